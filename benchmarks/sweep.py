@@ -329,7 +329,7 @@ def prepare_dataset(dataset_id: str, size: int | None) -> tuple[str | None, str]
     :return: ``(path, message)``; path None when the dataset cannot be made yet (no bundled behaviour policy)
     """
     from sb3_bisim.data.generate import default_output, make_dataset
-    from sb3_bisim.data.registry import DATASETS, available
+    from sb3_bisim.data.registry import DATASETS, available, retire_stale
 
     if dataset_id not in DATASETS:
         if pathlib.Path(dataset_id).exists():
@@ -338,10 +338,11 @@ def prepare_dataset(dataset_id: str, size: int | None) -> tuple[str | None, str]
     if not available(dataset_id):
         return None, "its behaviour policy is not bundled yet (sb3_bisim/data/policies): skipped"
     path = default_output(dataset_id, size, 0)
+    stale = retire_stale(dataset_id, path)
     if path.exists():
         return str(path), f"cached at {path}"
     make_dataset(dataset_id, size=size, seed=0, out=path, progress_bar=False)
-    return str(path), f"generated at {path}"
+    return str(path), f"generated at {path}" + (f" (the cached file was out of date: {stale})" if stale else "")
 
 
 def plan(protocol: Protocol, datasets: Iterable[str], variants: Iterable[str], seeds: Iterable[int],

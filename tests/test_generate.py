@@ -107,6 +107,32 @@ def test_load_dataset_makes_a_missing_id_on_first_use(monkeypatch) -> None:
     assert cached.stat().st_mtime_ns == mtime  # reused, not regenerated
 
 
+def test_cached_dataset_of_an_older_policy_is_made_again(monkeypatch, tmp_path) -> None:
+    import dataclasses
+    import shutil
+
+    policies = tmp_path / "policies"
+    policies.mkdir()
+    for name in ("hopper-medium.pt", "hopper-medium.json", "hopper-expert.pt", "hopper-expert.json"):
+        shutil.copy(registry.PACKAGE_POLICY_DIR / name, policies / name)
+    monkeypatch.setenv("SB3_BISIM_POLICY_DIR", str(policies))
+    spec = dataclasses.replace(registry.DATASETS["hopper-medium-v5"], default_size=100)
+    monkeypatch.setitem(registry.DATASETS, "hopper-medium-v5", spec)
+    cached = registry.cached_path("hopper-medium-v5")
+    first = load_dataset("hopper-medium-v5")
+    assert registry.stale_reason("hopper-medium-v5", cached) is None
+    old_digest = _digest(cached)
+    # the package now ships another medium policy: the cache is out of date, made again, the old file kept
+    shutil.copy(policies / "hopper-expert.pt", policies / "hopper-medium.pt")
+    assert "hopper-medium.pt" in registry.stale_reason("hopper-medium-v5", cached)
+    with pytest.warns(UserWarning, match="made again from the bundled policy"):
+        second = load_dataset("hopper-medium-v5")
+    kept = [f for f in cached.parent.iterdir() if ".stale-" in f.name]
+    assert len(kept) == 1 and _digest(kept[0]) == old_digest
+    assert registry.stale_reason("hopper-medium-v5", cached) is None
+    assert not np.array_equal(first.actions, second.actions)
+
+
 def test_unknown_id_lists_valid_ids(tmp_path) -> None:
     with pytest.raises(ValueError, match="hopper-medium-v5") as info:
         make_dataset("hopper-medium-v2", size=10, out=tmp_path / "x.hdf5")

@@ -8,9 +8,12 @@ into ``$SB3_BISIM_DATA`` (default ``~/.sb3_bisim/datasets``) and reused afterwar
 from __future__ import annotations
 
 import difflib
+import hashlib
+import json
 import os
 import pathlib
 import re
+import warnings
 from dataclasses import dataclass
 
 from sb3_bisim.data.dataset import REF_SCORES  # D4RL's reference returns (random, expert)
@@ -153,8 +156,75 @@ def resolve_dataset_id(name: str, progress_bar: bool = True) -> pathlib.Path | N
             raise _unknown(name)
         return None
     path = cached_path(name)
+    retire_stale(name, path)
     if not path.exists():
         from sb3_bisim.data.generate import make_dataset  # lazy: MuJoCo and torch
 
         make_dataset(name, out=path, progress_bar=progress_bar)
     return path
+
+
+def retire_stale(dataset_id: str, path: pathlib.Path) -> str | None:
+    """Rename a generated file that :func:`stale_reason` calls out of date (``<name>.stale-<sha8>.hdf5``), warning.
+
+    :param dataset_id: a generated dataset id
+    :param path: the file, which may not exist
+    :return: the reason, or None when the file is absent or still matches the bundled policy
+    """
+    reason = stale_reason(dataset_id, path) if path.exists() else None
+    if reason is not None:
+        kept = path.with_name(f"{path.stem}.stale-{_short_sha(path)}{path.suffix}")
+        path.rename(kept)
+        warnings.warn(f"{path}: {reason}; the old file is kept as {kept.name} and {dataset_id} is made again from the "
+                      "bundled policy", UserWarning, stacklevel=3)
+    return reason
+
+
+def _short_sha(path: pathlib.Path, n: int = 8) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:n]
+
+
+def _recorded_policy_files(path: pathlib.Path) -> dict[str, str] | None:
+    """``{file name: sha256}`` of the policy files recorded in a generated file's metadata (None if unreadable)."""
+    import h5py
+
+    from sb3_bisim.data.readers import METADATA_KEY
+
+    try:
+        with h5py.File(path, "r") as file:
+            node = file.get(METADATA_KEY)
+            if not isinstance(node, h5py.Dataset):
+                return None
+            raw = node[()]
+        meta = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
+    except (OSError, ValueError):
+        return None
+    policy = (meta.get("metadata") or {}).get("policy")
+    records = policy if isinstance(policy, list) else [policy] if isinstance(policy, dict) else []
+    return {r["file"]: r["sha256"] for r in records if isinstance(r, dict) and "file" in r and "sha256" in r}
+
+
+def stale_reason(dataset_id: str, path: str | os.PathLike, policies: pathlib.Path | None = None) -> str | None:
+    """Why a cached dataset no longer matches the bundled policy files, or None when it still does.
+
+    A cached file records the SHA-256 of the policy files it was rolled out with; when the package ships a newer
+    policy (a longer-trained expert, say) the cache is out of date. Files of ``random`` datasets, files without our
+    metadata, and a policy folder lacking the files (nothing to compare with) are never called stale.
+
+    :param dataset_id: a generated dataset id
+    :param path: the cached file
+    :param policies: the policy folder (default :func:`policy_dir`)
+    """
+    spec = get_spec(dataset_id)
+    folder = policy_dir() if policies is None else pathlib.Path(policies)
+    if not spec.policy_files or not all((folder / f).is_file() for f in spec.policy_files):
+        return None
+    recorded = _recorded_policy_files(pathlib.Path(path))
+    if not recorded:
+        return None
+    for f in spec.policy_files:
+        name = pathlib.PurePath(f).name
+        if name in recorded and recorded[name] != _short_sha(folder / f, 64):
+            return (f"made with another {name} (sha256 {recorded[name][:8]}) than the bundled one "
+                    f"({_short_sha(folder / f)})")
+    return None
