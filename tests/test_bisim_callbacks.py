@@ -143,3 +143,19 @@ def test_bad_callback_arguments_are_refused():
         EffectiveDimensionCallback(every=0)
     with pytest.raises(ValueError, match="batch_size"):
         BisimResidualCallback(batch_size=1)
+
+
+def test_td3bc_with_pretraining_callbacks_saves_and_loads(hopper_data, tmp_path):
+    # the pretraining callbacks hold the logger's locks: save leaves them out of the saved settings
+    callbacks = [EffectiveDimensionCallback(every=10, n_samples=256), BisimResidualCallback(every=10, batch_size=64)]
+    model = TD3BC("MlpPolicy", None, dataset=hopper_data, policy_kwargs=dict(net_arch=[32, 32],
+                  features_extractor_class=BisimEncoder, features_extractor_kwargs=dict(features_dim=16, net_arch=(16, 16))),
+                  pretrain=dict(steps=20, batch_size=32, callback=callbacks, progress_bar=False), seed=0, device="cpu")
+    model.learn(10)
+    model.save(tmp_path / "model.zip")
+    assert model.pretrain["callback"] is callbacks  # the model in memory keeps its settings
+    loaded = TD3BC.load(tmp_path / "model.zip", dataset=hopper_data)
+    assert loaded.pretrain == dict(steps=20, batch_size=32, progress_bar=False)
+    assert loaded.num_timesteps == 10
+    obs = hopper_data.observations[:5]
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])

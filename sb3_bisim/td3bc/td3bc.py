@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -22,6 +23,9 @@ from torch.nn import functional as F
 from sb3_bisim.buffers import OfflineReplayBuffer, as_dataset
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.extractors import BisimEncoder, NormalizedFlattenExtractor
+
+#: ``pretrain`` settings that ``save`` leaves out (objects of this process: callbacks hold locks and the model)
+_PROCESS_BOUND_PRETRAIN_KEYS = ("callback", "logger")
 
 SelfTD3BC = TypeVar("SelfTD3BC", bound="TD3BC")
 
@@ -419,6 +423,23 @@ class TD3BC(TD3):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+    def save(self, path: str | os.PathLike | Any, exclude: Iterable[str] | None = None,
+             include: Iterable[str] | None = None) -> None:
+        """SB3's ``save``; the pretraining settings are saved without their callbacks and logger (not picklable,
+        and tied to this process).
+
+        :param path: file or file-like object to save to
+        :param exclude: names of parameters that should be excluded in addition to the default ones
+        :param include: names of parameters that might be excluded but should be included anyway
+        """
+        pretrain = self.pretrain
+        if isinstance(pretrain, dict):
+            self.pretrain = {k: v for k, v in pretrain.items() if k not in _PROCESS_BOUND_PRETRAIN_KEYS}
+        try:
+            super().save(path, exclude, include)
+        finally:
+            self.pretrain = pretrain
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset", "_feature_buffer", "_online_params", "_target_params"]
