@@ -12,7 +12,9 @@ no RS), ``mico_ebs`` (expectile 0.7, no RS; the paper excludes MICo+RS) and ``d3
 the same raw states, run in ``benchmarks/.venv-d3rlpy`` by ``benchmarks/d3rlpy_runner.py``; made by
 ``benchmarks/setup_d3rlpy.sh``, skipped with a message when it is missing).
 
-Protocols (``PROTOCOLS``): ``mini`` (the default, about 2 hours on 2 cores), ``full`` (the paper's) and ``tiny``
+Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 9 to 14 min
+each measured on a busy 2-core machine, about 6 core-hours, so about 3 hours with ``--workers 2`` on 2 idle cores;
+it resumes cell by cell), ``full`` (the paper's) and ``tiny``
 (tests). Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
     python benchmarks/sweep.py [--protocol mini|full|tiny] [--tiny] [--datasets a,b] [--variants a,b] [--seeds 0,1]
@@ -76,6 +78,9 @@ class Protocol:
     :param eval_episodes: episodes per evaluation
     :param diagnostic_every: effective dimension and residual every this many pretraining steps
     :param note: one line saying how it differs from the paper
+    :param checkpoint_every: save a cell's model and evaluations every this many TD3+BC steps (at the multiples
+        that are also evaluation steps, so that the evaluations keep their schedule), so that an interrupted cell
+        resumes there on rerun; None: cells restart from scratch
     """
 
     name: str
@@ -88,6 +93,7 @@ class Protocol:
     eval_episodes: int
     diagnostic_every: int
     note: str = ""
+    checkpoint_every: int | None = None
 
     def describe(self) -> str:
         size = "default size" if self.dataset_size is None else f"{self.dataset_size:,} transitions"
@@ -99,11 +105,13 @@ class Protocol:
 PROTOCOLS: dict[str, Protocol] = {
     "full": Protocol("full", tuple(f"{env}-{level}-v5" for env in _ENVS
                                    for level in ("medium", "medium-replay", "medium-expert", "expert")),
-                     tuple(range(10)), None, 100_000, 1_000_000, 5000, 10, 1000, note="the paper's protocol"),
+                     tuple(range(10)), None, 100_000, 1_000_000, 5000, 10, 1000, note="the paper's protocol",
+                     checkpoint_every=50_000),
     "mini": Protocol("mini", ("halfcheetah-medium-v5", "hopper-medium-v5"), (0, 1, 2), 200_000, 10_000, 50_000, 5000, 5,
                      500, note="shortened from the paper's 12 datasets x 10 seeds, 1M transitions, 100k pretraining "
-                     "+ 1M TD3+BC steps, 10 evaluation episodes"),
-    "tiny": Protocol("tiny", ("hopper-random-v5",), (0, 1), 2000, 50, 50, 25, 1, 25, note="for tests only"),
+                     "+ 1M TD3+BC steps, 10 evaluation episodes", checkpoint_every=10_000),
+    "tiny": Protocol("tiny", ("hopper-random-v5",), (0, 1), 2000, 50, 50, 25, 1, 25, note="for tests only",
+                     checkpoint_every=25),
 }
 
 
@@ -198,6 +206,62 @@ def _curve(pairs: Sequence[tuple[int, float]]) -> dict[str, list]:
     return {"steps": [int(s) for s, _ in pairs], "values": [float(v) for _, v in pairs]}
 
 
+def checkpoint_paths(cell: Cell) -> tuple[pathlib.Path, pathlib.Path]:
+    """A cell's checkpoint: the model (``seed<k>.ckpt.zip``) and its evaluations so far (``seed<k>.ckpt.json``)."""
+    return cell.path.with_suffix(".ckpt.zip"), cell.path.with_suffix(".ckpt.json")
+
+
+def read_checkpoint(cell: Cell) -> dict[str, Any] | None:
+    """The state of an interrupted cell, or None (no checkpoint, or one that does not match this cell)."""
+    model_path, state_path = checkpoint_paths(cell)
+    try:
+        state = json.loads(state_path.read_text())
+    except (OSError, ValueError):
+        return None
+    protocol = json.loads(json.dumps(dataclasses.asdict(cell.protocol)))  # tuples as JSON gives them back
+    same = all(state.get(k) == v for k, v in (("protocol", protocol),
+                                                ("dataset", cell.dataset), ("variant", cell.variant), ("seed", cell.seed)))
+    if not same or not model_path.is_file():
+        return None
+    return state
+
+
+def _checkpoint_callback(cell: Cell, evaluation: Any, state: dict[str, Any], diagnostics: list[Any]) -> Any:
+    """An SB3 callback that saves the cell's model, then its evaluations and the pretraining's diagnostic curves,
+    every ``protocol.checkpoint_every`` steps (each file written whole, the model first)."""
+    from stable_baselines3.common.callbacks import BaseCallback  # SB3 is imported in the workers only
+
+    model_path, state_path = checkpoint_paths(cell)
+    every, total, eval_freq = cell.protocol.checkpoint_every, cell.protocol.td3bc_steps, cell.protocol.eval_freq
+    start = time.perf_counter()
+
+    class _Checkpoint(BaseCallback):
+        def _on_step(self) -> bool:
+            steps = self.model.num_timesteps
+            if every and steps % every == 0 and steps % eval_freq == 0 and steps < total:
+                if diagnostics:  # the pretraining's curves, final once TD3+BC runs
+                    state["diagnostics"] = _diagnostic_curves(diagnostics)
+                model_path.parent.mkdir(parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(prefix=f".{model_path.name}.", suffix=".tmp.zip", dir=model_path.parent)
+                os.close(fd)
+                try:
+                    self.model.save(tmp)
+                    os.replace(tmp, model_path)
+                finally:
+                    pathlib.Path(tmp).unlink(missing_ok=True)
+                write_json_atomically(state_path, dict(
+                    state, steps=steps, eval=_eval_record(evaluation),
+                    wall_time_s=state.get("wall_time_s", 0.0) + time.perf_counter() - start))
+            return True
+
+    return _Checkpoint()
+
+
+def _eval_record(evaluation: Any) -> dict[str, list]:
+    return {"steps": list(evaluation.timesteps), "normalized_scores": list(evaluation.normalized_scores),
+            "mean_returns": list(evaluation.mean_rewards)}
+
+
 def _run_sb3_bisim(cell: Cell) -> dict[str, Any]:
     from sb3_bisim import TD3BC, load_dataset
     from sb3_bisim.callbacks import BisimResidualCallback, EffectiveDimensionCallback, NormalizedScoreEvalCallback
@@ -205,28 +269,42 @@ def _run_sb3_bisim(cell: Cell) -> dict[str, Any]:
     p = cell.protocol
     dataset = load_dataset(cell.dataset_path)
     pretrain = VARIANTS[cell.variant]["pretrain"]
-    diagnostics: list[Any] = []
-    settings: dict[str, Any] | None = None
-    if pretrain is not None:
-        diagnostics = [EffectiveDimensionCallback(p.diagnostic_every), BisimResidualCallback(p.diagnostic_every)]
-        settings = dict(pretrain, steps=p.pretrain_steps, device="cpu")
-    model = TD3BC("MlpPolicy", dataset.env_id, dataset=dataset, seed=cell.seed, device="cpu",
-                  pretrain=None if settings is None else dict(settings, callback=diagnostics), cache_features=True)
+    settings = None if pretrain is None else dict(pretrain, steps=p.pretrain_steps, device="cpu")
     evaluation = NormalizedScoreEvalCallback(dataset.env_id, eval_freq=p.eval_freq, n_eval_episodes=p.eval_episodes)
-    model.learn(p.td3bc_steps, callback=evaluation)
-    result: dict[str, Any] = {
-        "eval": {"steps": list(evaluation.timesteps), "normalized_scores": list(evaluation.normalized_scores),
-                 "mean_returns": list(evaluation.mean_rewards)},
-        "pretrain_settings": settings,
-    }
-    if diagnostics:
-        dims, residuals = diagnostics
-        result["effective_dim"] = _curve(dims.effective_dims)
-        result["effective_dim_eig"] = _curve(dims.effective_dims_eig)
-        result["residual_mean"] = _curve(residuals.residual_means)
-        result["residual_abs"] = _curve(residuals.residual_abs)
-        result["residual_positive_frac"] = _curve(residuals.residual_positive_fracs)
+    state = read_checkpoint(cell) if p.checkpoint_every else None
+    diagnostics: list[Any] = []
+    if state is not None:  # resume: the pretrained, frozen encoder and the TD3+BC state come with the model
+        model = TD3BC.load(checkpoint_paths(cell)[0], dataset=dataset, device="cpu")
+        evaluation.timesteps, evaluation.mean_rewards = list(state["eval"]["steps"]), list(state["eval"]["mean_returns"])
+        evaluation.normalized_scores = list(state["eval"]["normalized_scores"])
+        state["resumed_at"] = [*state.get("resumed_at", []), model.num_timesteps]
+    else:
+        if pretrain is not None:
+            diagnostics = [EffectiveDimensionCallback(p.diagnostic_every), BisimResidualCallback(p.diagnostic_every)]
+        model = TD3BC("MlpPolicy", dataset.env_id, dataset=dataset, seed=cell.seed, device="cpu",
+                      pretrain=None if settings is None else dict(settings, callback=diagnostics), cache_features=True)
+        state = {"protocol": dataclasses.asdict(p), "dataset": cell.dataset, "variant": cell.variant, "seed": cell.seed,
+                 "diagnostics": {}}
+    callbacks = [evaluation]
+    if p.checkpoint_every:
+        callbacks.append(_checkpoint_callback(cell, evaluation, state, diagnostics))
+    resumed = model.num_timesteps > 0
+    model.learn(p.td3bc_steps - model.num_timesteps, callback=callbacks, reset_num_timesteps=not resumed)
+    curves = _diagnostic_curves(diagnostics) if diagnostics else state["diagnostics"]
+    result: dict[str, Any] = {"eval": _eval_record(evaluation), "pretrain_settings": settings, **curves}
+    if resumed:  # the record says so: a resumed run is not bit-identical to an uninterrupted one (RNG streams)
+        result["resumed_at"] = state["resumed_at"]
+        result["wall_time_before_resume_s"] = state.get("wall_time_s", 0.0)
     return result
+
+
+def _diagnostic_curves(diagnostics: list[Any]) -> dict[str, dict[str, list]]:
+    if not diagnostics:
+        return {}
+    dims, residuals = diagnostics
+    return {"effective_dim": _curve(dims.effective_dims), "effective_dim_eig": _curve(dims.effective_dims_eig),
+            "residual_mean": _curve(residuals.residual_means), "residual_abs": _curve(residuals.residual_abs),
+            "residual_positive_frac": _curve(residuals.residual_positive_fracs)}
 
 
 def _run_d3rlpy(cell: Cell, python: str | os.PathLike) -> dict[str, Any]:
@@ -296,7 +374,7 @@ def run_cell(cell: Cell, d3rlpy_python: str | None = None, write: bool = True) -
         if write:
             write_outcome(cell, failure)
         return failure
-    wall = time.perf_counter() - start
+    wall = time.perf_counter() - start + result.get("wall_time_before_resume_s", 0.0)
     scores = result["eval"]["normalized_scores"]
     payload = {
         "protocol": cell.protocol.name, "dataset": cell.dataset, "variant": cell.variant, "seed": cell.seed,
@@ -317,6 +395,8 @@ def run_cell(cell: Cell, d3rlpy_python: str | None = None, write: bool = True) -
     if write:
         write_outcome(cell, summary)
         del summary["record"]
+    for path in checkpoint_paths(cell):
+        path.unlink(missing_ok=True)
     return summary
 
 

@@ -240,3 +240,48 @@ def test_a_failing_cell_leaves_a_failure_record_and_no_result(tmp_path: pathlib.
     assert summary["status"] == "failed" and "missing.hdf5" in summary["traceback"]
     assert not cell.path.exists() and not sweep.is_finished(cell.path)
     assert "FileNotFoundError" in json.loads(cell.path.with_suffix(".failed.json").read_text())["traceback"]
+
+
+def test_an_interrupted_cell_resumes_from_its_checkpoint(tiny_sweep: tuple[pathlib.Path, dict], tmp_path: pathlib.Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    root, _ = tiny_sweep
+    data_file = next((root / "datasets").glob("hopper-random-v5*.hdf5"))
+    protocol = dataclasses.replace(TINY, td3bc_steps=75, checkpoint_every=25)
+    cell = sweep.Cell(protocol, "hopper-random-v5", "simsr_rs_ebs", 0, str(data_file), str(tmp_path))
+    model_path, state_path = sweep.checkpoint_paths(cell)
+    original = sweep._checkpoint_callback
+
+    def interrupting(*args):  # the session stops right after the checkpoint at step 50
+        callback = original(*args)
+        on_step = callback._on_step
+
+        def _on_step() -> bool:
+            on_step()
+            if callback.model.num_timesteps == 50:
+                raise KeyboardInterrupt
+            return True
+
+        callback._on_step = _on_step
+        return callback
+
+    monkeypatch.setattr(sweep, "_checkpoint_callback", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_cell(cell)
+    assert not cell.path.exists() and model_path.is_file()
+    state = json.loads(state_path.read_text())
+    assert state["steps"] == 50 and state["eval"]["steps"] == [25, 50]
+    assert state["diagnostics"]["effective_dim"]["steps"] == [0, 25, 50]
+    monkeypatch.setattr(sweep, "_checkpoint_callback", original)
+    # a checkpoint of another protocol is not used
+    other = dataclasses.replace(cell, protocol=dataclasses.replace(protocol, eval_episodes=2))
+    assert sweep.read_checkpoint(other) is None and sweep.read_checkpoint(cell) is not None
+    summary = sweep.run_cell(cell)
+    assert summary["status"] == "done"
+    record = json.loads(cell.path.read_text())
+    assert record["resumed_at"] == [50]
+    assert record["eval"]["steps"] == [25, 50, 75]
+    assert record["eval"]["normalized_scores"][:2] == state["eval"]["normalized_scores"]
+    assert record["effective_dim"] == state["diagnostics"]["effective_dim"]
+    assert record["wall_time_s"] >= record["wall_time_before_resume_s"] > 0
+    assert not model_path.exists() and not state_path.exists()
+
