@@ -122,17 +122,28 @@ def _encoder_device(encoder: th.nn.Module) -> th.device:
 
 
 class _PeriodicDiagnostic(BaseCallback):
-    """Runs ``evaluate()`` at the start of training and then every ``self.every`` steps (``model.num_timesteps``)."""
+    """Runs ``evaluate()`` at the start of training and then every ``self.every`` steps (``model.num_timesteps``).
+
+    The start's values get a row of their own at the starting step, dumped at the first step (after every
+    callback has recorded its start values, before the training records anything: a later evaluation would
+    otherwise overwrite them before the training's first dump); later values go out with the training's next dump.
+    """
 
     every: int
+    _start_step: int | None = None
 
     def evaluate(self) -> object:
         raise NotImplementedError
 
     def _on_training_start(self) -> None:
         self.evaluate()
+        self._start_step = self.num_timesteps
 
     def _on_step(self) -> bool:
+        if self._start_step is not None:
+            if self.logger.name_to_value:  # not yet dumped by another diagnostic
+                self.logger.dump(self._start_step)
+            self._start_step = None
         if self.num_timesteps % self.every == 0:
             self.evaluate()
         return True

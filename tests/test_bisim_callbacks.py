@@ -46,9 +46,13 @@ def test_pretraining_logs_every_key_to_csv(hopper_data, tmp_path):
     pretrain_encoder(hopper_data, steps=30, log_interval=10, log_dir=str(tmp_path), callback=[effective_dim, residual],
                      **SMALL)
     rows = read_csv(tmp_path / "progress.csv")
-    assert len(rows) == 3
+    assert len(rows) == 4
+    # the start's values have a row of their own (no loss yet), then one row every 10 steps with every key
+    assert rows[0]["bisim/loss"] == "" and int(rows[0]["bisim/effective_dim"]) == effective_dim.effective_dims[0][1]
+    assert float(rows[0]["bisim/residual_mean"]) == pytest.approx(residual.residual_means[0][1])
     for key in KEYS:
-        assert all(row[key] != "" for row in rows), key
+        assert all(row[key] != "" for row in rows[1:]), key
+    assert [int(row["bisim/steps"]) for row in rows[1:]] == [10, 20, 30]
     # histories: the start of training, then every 10 steps
     assert [step for step, _ in effective_dim.effective_dims] == [0, 10, 20, 30]
     assert [step for step, _ in residual.residual_means] == [0, 10, 20, 30]

@@ -79,7 +79,7 @@ def test_pretrain_writes_encoder_with_its_settings_and_the_diagnostics_logs(enco
     assert _column(rows, "bisim/steps") == [10, 20, 30]
     assert len(_column(rows, "bisim/loss")) == 3
     assert all(1 <= d <= 256 for d in _column(rows, "bisim/effective_dim"))
-    assert len(_column(rows, "bisim/residual_mean")) == 3
+    assert len(_column(rows, "bisim/residual_mean")) == 4  # the start, then every 10 steps
     assert any(encoder_run.glob("events.out.tfevents*"))
     assert not (encoder_run / "checkpoint.pt").exists()  # removed once encoder.pt is written
     assert json.loads((encoder_run / "run.json").read_text())["dataset"] == str(data_file)
