@@ -8,6 +8,7 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
 - per variant, the IQM over all (dataset, seed) runs with its 95% stratified bootstrap interval (rliable's method,
   ``sb3_bisim.metrics.stratified_bootstrap_ci``; strata are datasets and every dataset needs the same number of
   runs, so each dataset contributes its first ``n`` seeds, ``n`` the smallest count among the variant's datasets);
+- the paper's claims (``CLAIMS``) against paired differences of the final scores, with the rule stated;
 - ``curves_<dataset>.png``: normalised score against TD3+BC steps, mean +- standard error over seeds, per variant;
 - ``diagnostics_<dataset>.png``: effective dimension (srank) and bisimulation residual against pretraining steps,
   per pretraining variant.
@@ -96,6 +97,68 @@ def iqm_by_variant(records: list[dict[str, Any]], reps: int = 2000, seed: int = 
         point, low, high = stratified_bootstrap_ci(matrix, statistic=iqm, reps=reps, seed=seed)
         out[variant] = {"iqm": point, "low": low, "high": high, "datasets": len(matrix), "runs_per_dataset": runs}
     return dict(sorted(out.items(), key=lambda item: _variant_rank(item[0])))
+
+
+#: the paper's claims that the sweep checks: (claim, variant a, variant b, kind); "greater": a above b,
+#: "not_below": a at or above b, "equal": a and b the same learner
+CLAIMS: tuple[tuple[str, str, str, str], ...] = (
+    ("SimSR without RS fails (RS restores it)", "simsr_rs", "simsr", "greater"),
+    ("EBS improves SimSR (with RS)", "simsr_rs_ebs", "simsr_rs", "greater"),
+    ("EBS improves MICo", "mico_ebs", "mico", "greater"),
+    ("SimSR+RS+EBS at or above TD3BC on raw states", "simsr_rs_ebs", "td3bc", "not_below"),
+    ("our TD3BC equals d3rlpy's TD3PlusBC on the same data", "td3bc", "d3rlpy_td3bc", "equal"),
+)
+#: an "equal" claim holds when the mean difference is within this many normalised points and within 2 SE of 0
+EQUAL_TOLERANCE = 5.0
+
+
+def paired_differences(records: list[dict[str, Any]], a: str, b: str) -> list[float]:
+    """Final-score differences ``a - b`` over the (dataset, seed) pairs where both variants finished."""
+    scores = {(r["dataset"], r["variant"], r["seed"]): r["final_normalized_score"] for r in records}
+    return [scores[(d, a, s)] - scores[(d, b, s)] for (d, v, s) in sorted(scores) if v == a and (d, b, s) in scores]
+
+
+def claim_verdict(differences: list[float], kind: str) -> tuple[float, float, str]:
+    """Mean difference, its standard error and a verdict under a stated rule (2 standard errors).
+
+    :param differences: paired differences ``a - b``
+    :param kind: ``greater``, ``not_below`` or ``equal``
+    :return: ``(mean, se, verdict)``; the verdict is ``supported``, ``contradicted`` or ``not resolved``
+        (``too few runs`` below 2 pairs)
+    """
+    if len(differences) < 2:
+        mean = float(differences[0]) if differences else math.nan
+        return mean, math.nan, "too few runs"
+    mean, se = mean_and_standard_error(differences)
+    if kind == "greater":
+        verdict = "supported" if mean > 2 * se else "contradicted" if mean < -2 * se else "not resolved"
+    elif kind == "not_below":
+        verdict = "contradicted" if mean < -2 * se else "supported"
+    elif kind == "equal":
+        verdict = ("supported" if abs(mean) <= EQUAL_TOLERANCE and abs(mean) <= 2 * se + 1e-12 else
+                   "contradicted" if abs(mean) > EQUAL_TOLERANCE and abs(mean) > 2 * se else "not resolved")
+    else:
+        raise ValueError(f"kind: expected 'greater', 'not_below' or 'equal', got {kind!r}")
+    return mean, se, verdict
+
+
+def claims_markdown(records: list[dict[str, Any]]) -> list[str]:
+    """The section that sets the sweep's numbers against the paper's claims."""
+    lines = ["## The paper's claims against these runs", "",
+             "Paired differences of the final score, a - b, over the (dataset, seed) pairs where both finished; "
+             "mean ± standard error. Rule: *greater* is supported when the mean is above 2 SE and contradicted below "
+             "-2 SE; *at or above* is contradicted below -2 SE; *equal* is supported when |mean| <= "
+             f"{EQUAL_TOLERANCE:g} points and <= 2 SE. A short protocol with few seeds is weak evidence either way.", "",
+             "| claim | a - b | difference | pairs | a > b in | verdict |", "|---|---|---|---|---|---|"]
+    for claim, a, b, kind in CLAIMS:
+        differences = paired_differences(records, a, b)
+        if not differences:
+            continue
+        mean, se, verdict = claim_verdict(differences, kind)
+        wins = sum(d > 0 for d in differences)
+        spread = f"{mean:+.1f} ± {se:.1f}" if not math.isnan(se) else f"{mean:+.1f}"
+        lines.append(f"| {claim} | {a} - {b} | {spread} | {len(differences)} | {wins}/{len(differences)} | {verdict} |")
+    return [*lines, ""]
 
 
 def _fmt(mean: float, se: float, n: int) -> str:
@@ -205,7 +268,8 @@ def markdown(records: list[dict[str, Any]], protocol: str) -> str:
     for variant, s in iqm_by_variant(records).items():
         lines.append(f"| {variant} | {s['iqm']:.1f} | [{s['low']:.1f}, {s['high']:.1f}] | {s['datasets']} | "
                      f"{s['runs_per_dataset']} |")
-    lines += ["", "## Plots", ""]
+    lines += ["", *claims_markdown(records)]
+    lines += ["## Plots", ""]
     lines += [f"![{d}](curves_{d}.png)" for d in datasets]
     lines += [f"![{d} diagnostics](diagnostics_{d}.png)" for d in datasets
               if any(r.get("effective_dim") for r in records if r["dataset"] == d)]

@@ -123,6 +123,29 @@ def test_report_standard_error_over_unequal_seed_counts(tmp_path: pathlib.Path) 
     assert "30.0 ± 15.3 (3)" in report.markdown(report.load_results(tmp_path, "x"), "x")
 
 
+def test_claims_use_paired_differences_and_the_stated_rule() -> None:
+    def rec(dataset: str, variant: str, seed: int, score: float) -> dict:
+        return {"dataset": dataset, "variant": variant, "seed": seed, "final_normalized_score": score}
+
+    records = [rec("a-v5", "simsr_rs", 0, 40.0), rec("a-v5", "simsr_rs", 1, 44.0), rec("a-v5", "simsr", 0, 2.0),
+               rec("a-v5", "simsr", 1, 1.0), rec("b-v5", "simsr_rs", 0, 30.0), rec("b-v5", "simsr", 0, 5.0),
+               rec("b-v5", "simsr", 1, 9.0)]  # b-v5 seed 1 has no simsr_rs: no pair
+    differences = report.paired_differences(records, "simsr_rs", "simsr")
+    assert differences == [38.0, 43.0, 25.0]
+    mean, se, verdict = report.claim_verdict(differences, "greater")
+    assert mean == pytest.approx(np.mean(differences)) and se == pytest.approx(np.std(differences, ddof=1) / math.sqrt(3))
+    assert verdict == "supported"
+    assert report.claim_verdict([-5.0, -6.0, -7.0], "greater")[2] == "contradicted"
+    assert report.claim_verdict([-5.0, 6.0, -2.0], "greater")[2] == "not resolved"
+    assert report.claim_verdict([-1.0, 1.0, 0.5], "not_below")[2] == "supported"
+    assert report.claim_verdict([-10.0, -11.0, -12.0], "not_below")[2] == "contradicted"
+    assert report.claim_verdict([1.0, -1.0, 0.5], "equal")[2] == "supported"
+    assert report.claim_verdict([20.0, 21.0, 22.0], "equal")[2] == "contradicted"
+    assert report.claim_verdict([3.0], "equal")[2] == "too few runs"
+    text = "\n".join(report.claims_markdown(records))
+    assert "| SimSR without RS fails (RS restores it) | simsr_rs - simsr | +35.3 ± 5.4 | 3 | 3/3 | supported |" in text
+
+
 def test_unavailable_dataset_is_reported_and_skipped(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SB3_BISIM_POLICY_DIR", str(tmp_path / "no-policies"))
     monkeypatch.setenv("SB3_BISIM_DATA", str(tmp_path / "datasets"))
