@@ -350,18 +350,79 @@ def write_outcome(cell: Cell, outcome: dict[str, Any]) -> None:
         write_json_atomically(failed, {k: v for k, v in outcome.items() if k != "record"})
 
 
-def run_cell(cell: Cell, d3rlpy_python: str | None = None, write: bool = True) -> dict[str, Any]:
+def claim_path(cell: Cell) -> pathlib.Path:
+    """``seed<k>.claim``: which process runs the cell now (host, pid, start time)."""
+    return cell.path.with_suffix(".claim")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, someone else's
+        return True
+    return True
+
+
+def try_claim(cell: Cell) -> str | None:
+    """Claim a cell for this process (a file made with ``O_EXCL``); None when claimed, else who holds it.
+
+    Several sweeps over one results folder (a second one started to use more cores, or one on another machine
+    with the folder shared) then never run the same cell twice. A claim of a dead process on this host is stale
+    and taken over; a claim from another host is respected (delete ``seed<k>.claim`` by hand if that run died).
+    """
+    path = claim_path(cell)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    me = {"host": platform.node(), "pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                holder = json.loads(path.read_text())
+            except (OSError, ValueError):
+                holder = {}
+            if holder.get("host") == me["host"] and isinstance(holder.get("pid"), int) and not _pid_alive(holder["pid"]):
+                path.unlink(missing_ok=True)  # stale: that process died
+                continue
+            return f"{holder.get('host', '?')} pid {holder.get('pid', '?')} since {holder.get('started', '?')}"
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        return None
+    return "a claim that keeps coming back"
+
+
+def run_cell(cell: Cell, d3rlpy_python: str | None = None, write: bool = True, rerun: bool = False) -> dict[str, Any]:
     """Train and evaluate one cell and write its JSON file; return a short summary.
+
+    With ``write``, a cell that another process finished (unless ``rerun``) or claimed (:func:`try_claim`) since the
+    sweep was planned is skipped.
 
     :param cell: the cell
     :param d3rlpy_python: the d3rlpy venv's interpreter (default ``D3RLPY_PYTHON``)
     :param write: write the cell's file here; with False the summary carries the record under ``"record"`` for the
         caller to write (the Ray backend writes on the driver, so workers need no shared filesystem)
-    :return: ``{"cell": ..., "status": "done" | "failed", "final_normalized_score": ..., "wall_time_s": ...}``
-        (``"traceback"`` when failed)
+    :param rerun: run it even when its file holds a result (``--force``)
+    :return: ``{"cell": ..., "status": "done" | "failed" | "skipped", "final_normalized_score": ...,
+        "wall_time_s": ...}`` (``"traceback"`` when failed, ``"reason"`` when skipped)
     """
-    _single_thread()
     name = f"{cell.dataset}/{cell.variant}/seed{cell.seed}"
+    if not write:
+        return _run_cell(cell, name, d3rlpy_python, write)
+    if not rerun and is_finished(cell.path):
+        return {"cell": name, "status": "skipped", "reason": "finished meanwhile by another process"}
+    holder = try_claim(cell)
+    if holder is not None:
+        return {"cell": name, "status": "skipped", "reason": f"claimed by {holder}"}
+    try:
+        return _run_cell(cell, name, d3rlpy_python, write)
+    finally:
+        claim_path(cell).unlink(missing_ok=True)
+
+
+def _run_cell(cell: Cell, name: str, d3rlpy_python: str | None, write: bool) -> dict[str, Any]:
+    _single_thread()
     start = time.perf_counter()
     try:
         _ensure_dataset(cell)
@@ -434,10 +495,10 @@ def plan(protocol: Protocol, datasets: Iterable[str], variants: Iterable[str], s
 
 
 def _run_local(cells: list[Cell], workers: int, d3rlpy_python: str | None, niceness: int,
-               report: Callable[[dict[str, Any]], None]) -> None:
+               report: Callable[[dict[str, Any]], None], rerun: bool = False) -> None:
     if workers <= 1:
         for cell in cells:
-            report(run_cell(cell, d3rlpy_python))
+            report(run_cell(cell, d3rlpy_python, rerun=rerun))
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -445,7 +506,7 @@ def _run_local(cells: list[Cell], workers: int, d3rlpy_python: str | None, nicen
     context = multiprocessing.get_context("spawn")  # no forked torch state in the workers
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init,
                              initargs=(niceness,)) as pool:
-        futures = [pool.submit(run_cell, cell, d3rlpy_python) for cell in cells]
+        futures = [pool.submit(run_cell, cell, d3rlpy_python, True, rerun) for cell in cells]
         for future in as_completed(futures):
             report(future.result())
 
@@ -547,7 +608,9 @@ def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: S
 
     def report(summary: dict[str, Any]) -> None:
         ran.append(summary)
-        if summary["status"] == "done":
+        if summary["status"] == "skipped":
+            say(f"[{len(ran)}/{len(todo)}] {summary['cell']}: skipped ({summary['reason']})", flush=True)
+        elif summary["status"] == "done":
             say(f"[{len(ran)}/{len(todo)}] {summary['cell']}: final normalised score "
                 f"{summary['final_normalized_score']:.1f} ({summary['wall_time_s']:.0f} s)", flush=True)
         else:
@@ -559,7 +622,7 @@ def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: S
     elif todo and backend == "ray":
         _run_ray(todo, workers, None if d3rlpy_python is None else str(python), ray_address, report)
     elif todo:
-        _run_local(todo, workers, None if d3rlpy_python is None else str(python), niceness, report)
+        _run_local(todo, workers, None if d3rlpy_python is None else str(python), niceness, report, force)
     return {"ran": ran, "skipped_finished": [str(c.path) for c in finished], "skipped_datasets": skipped_datasets,
             "skipped_variants": skipped_variants}
 
@@ -589,8 +652,10 @@ def main(argv: list[str] | None = None) -> int:
     seeds = [int(s) for s in _csv(args.seeds)] if args.seeds else None
     outcome = sweep(protocol, _csv(args.datasets), _csv(args.variants), seeds, args.out, args.workers, args.backend,
                     args.ray_address, args.d3rlpy_python, args.dataset_size, args.force, args.dry_run, args.nice)
-    failed = [s for s in outcome["ran"] if s["status"] != "done"]
-    print(f"done: {len(outcome['ran']) - len(failed)} ran, {len(failed)} failed, "
+    failed = [s for s in outcome["ran"] if s["status"] == "failed"]
+    skipped = [s for s in outcome["ran"] if s["status"] == "skipped"]
+    print(f"done: {len(outcome['ran']) - len(failed) - len(skipped)} ran, {len(failed)} failed, "
+          f"{len(skipped)} taken by another process, "
           f"{len(outcome['skipped_finished'])} already finished, datasets skipped: {list(outcome['skipped_datasets'])}, "
           f"variants skipped: {list(outcome['skipped_variants'])}")
     return 1 if failed else 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import pathlib
 import subprocess
 import sys
@@ -308,3 +309,30 @@ def test_an_interrupted_cell_resumes_from_its_checkpoint(tiny_sweep: tuple[pathl
     assert record["wall_time_s"] >= record["wall_time_before_resume_s"] > 0
     assert not model_path.exists() and not state_path.exists()
 
+
+
+def test_a_cell_claimed_or_finished_by_another_process_is_skipped(tiny_sweep: tuple[pathlib.Path, dict],
+                                                                  tmp_path: pathlib.Path) -> None:
+    root, _ = tiny_sweep
+    data_file = next((root / "datasets").glob("hopper-random-v5*.hdf5"))
+    cell = sweep.Cell(TINY, "hopper-random-v5", "td3bc", 0, str(data_file), str(tmp_path))
+    claim = sweep.claim_path(cell)
+    claim.parent.mkdir(parents=True)
+    # a live process holds it (this one's parent): skipped, its claim untouched
+    claim.write_text(json.dumps({"host": sweep.platform.node(), "pid": os.getppid(), "started": "t"}))
+    summary = sweep.run_cell(cell)
+    assert summary["status"] == "skipped" and f"pid {os.getppid()}" in summary["reason"]
+    assert not cell.path.exists() and claim.exists()
+    # another host's claim is respected too
+    claim.write_text(json.dumps({"host": "elsewhere", "pid": 1, "started": "t"}))
+    assert sweep.run_cell(cell)["status"] == "skipped"
+    # a dead process's claim is stale: taken over, the cell runs, the claim is released
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    claim.write_text(json.dumps({"host": sweep.platform.node(), "pid": dead.pid, "started": "t"}))
+    assert sweep.run_cell(cell)["status"] == "done"
+    assert sweep.is_finished(cell.path) and not claim.exists()
+    # finished meanwhile: skipped without running, unless rerun
+    mtime = cell.path.stat().st_mtime_ns
+    assert sweep.run_cell(cell)["status"] == "skipped" and cell.path.stat().st_mtime_ns == mtime
+    assert sweep.run_cell(cell, rerun=True)["status"] == "done" and cell.path.stat().st_mtime_ns != mtime
