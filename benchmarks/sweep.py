@@ -273,12 +273,16 @@ def _run_sb3_bisim(cell: Cell) -> dict[str, Any]:
     evaluation = NormalizedScoreEvalCallback(dataset.env_id, eval_freq=p.eval_freq, n_eval_episodes=p.eval_episodes)
     state = read_checkpoint(cell) if p.checkpoint_every else None
     diagnostics: list[Any] = []
+    model = None
     if state is not None:  # resume: the pretrained, frozen encoder and the TD3+BC state come with the model
         model = TD3BC.load(checkpoint_paths(cell)[0], dataset=dataset, device="cpu")
+        if model.num_timesteps != state.get("steps"):  # the two files of different saves: start over
+            model, state = None, None
+    if state is not None:
         evaluation.timesteps, evaluation.mean_rewards = list(state["eval"]["steps"]), list(state["eval"]["mean_returns"])
         evaluation.normalized_scores = list(state["eval"]["normalized_scores"])
         state["resumed_at"] = [*state.get("resumed_at", []), model.num_timesteps]
-    else:
+    else:  # a fresh start
         if pretrain is not None:
             diagnostics = [EffectiveDimensionCallback(p.diagnostic_every), BisimResidualCallback(p.diagnostic_every)]
         model = TD3BC("MlpPolicy", dataset.env_id, dataset=dataset, seed=cell.seed, device="cpu",
