@@ -14,7 +14,7 @@ the same raw states, run in ``benchmarks/.venv-d3rlpy`` by ``benchmarks/d3rlpy_r
 
 Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 9 to 14 min
 each measured on a busy 2-core machine, about 6 core-hours, so about 3 hours with ``--workers 2`` on 2 idle cores;
-it resumes cell by cell), ``full`` (the paper's) and ``tiny``
+it resumes cell by cell, and inside a cell from its last checkpoint), ``full`` (the paper's) and ``tiny``
 (tests). Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
     python benchmarks/sweep.py [--protocol mini|full|tiny] [--tiny] [--datasets a,b] [--variants a,b] [--seeds 0,1]
