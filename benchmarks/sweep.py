@@ -8,9 +8,10 @@ on where it stopped. ``benchmarks/report.py`` turns the files into a table and p
 
 Variants (``VARIANTS``): ``td3bc`` (TD3+BC on raw states), ``simsr`` (expectile 0.5, raw rewards, c_r = 1),
 ``simsr_rs`` (min-max rewards, c_r = 1 - gamma), ``simsr_rs_ebs`` (RS and expectile 0.6), ``mico`` (expectile 0.5,
-no RS), ``mico_ebs`` (expectile 0.7, no RS; the paper excludes MICo+RS) and ``d3rlpy_td3bc`` (d3rlpy's TD3PlusBC on
-the same raw states, run in ``benchmarks/.venv-d3rlpy`` by ``benchmarks/d3rlpy_runner.py``; made by
-``benchmarks/setup_d3rlpy.sh``, skipped with a message when it is missing).
+no RS), ``mico_ebs`` (expectile 0.7, no RS; the paper excludes MICo+RS), both MICo variants with terminal masking (a
+departure from the paper: without it MICo diverges on hopper, see ``benchmarks/mico_stability.py``), and
+``d3rlpy_td3bc`` (d3rlpy's TD3PlusBC on the same raw states, run in ``benchmarks/.venv-d3rlpy`` by
+``benchmarks/d3rlpy_runner.py``; made by ``benchmarks/setup_d3rlpy.sh``, skipped with a message when it is missing).
 
 Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 9 to 14 min
 each measured on a busy 2-core machine, about 6 core-hours, so about 3 hours with ``--workers 2`` on 2 idle cores;
@@ -54,10 +55,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "simsr_rs_ebs": {"backend": "sb3_bisim",
                      "pretrain": {"objective": "simsr", "expectile": 0.6, "reward_scaling": "minmax",
                                   "reward_scale": None}},
+    # MICo with terminal masking: without it MICo diverges on hopper (benchmarks/mico_stability.py); halfcheetah has
+    # no terminals, where the mask changes nothing
     "mico": {"backend": "sb3_bisim",
-             "pretrain": {"objective": "mico", "expectile": 0.5, "reward_scaling": None, "reward_scale": 1.0}},
+             "pretrain": {"objective": "mico", "expectile": 0.5, "reward_scaling": None, "reward_scale": 1.0,
+                          "terminal_mask": True}},
     "mico_ebs": {"backend": "sb3_bisim",
-                 "pretrain": {"objective": "mico", "expectile": 0.7, "reward_scaling": None, "reward_scale": 1.0}},
+                 "pretrain": {"objective": "mico", "expectile": 0.7, "reward_scaling": None, "reward_scale": 1.0,
+                              "terminal_mask": True}},
     "d3rlpy_td3bc": {"backend": "d3rlpy", "pretrain": None},
 }
 

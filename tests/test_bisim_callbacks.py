@@ -163,3 +163,15 @@ def test_td3bc_with_pretraining_callbacks_saves_and_loads(hopper_data, tmp_path)
     assert loaded.num_timesteps == 10
     obs = hopper_data.observations[:5]
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+def test_mico_without_terminal_mask_on_a_dataset_with_terminals_warns(hopper_data):
+    assert hopper_data.terminals.any()  # hopper falls
+    with pytest.warns(UserWarning, match="terminal_mask=True"):
+        BisimPretrainer(hopper_data, objective="mico", reward_scaling=None, **SMALL)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning with the mask, nor for SimSR (a bounded distance)
+        BisimPretrainer(hopper_data, objective="mico", reward_scaling=None, terminal_mask=True, **SMALL)
+        BisimPretrainer(hopper_data, objective="simsr", **SMALL)

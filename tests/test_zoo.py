@@ -57,6 +57,8 @@ def test_zoo_configs_are_the_paper_variants_for_each_env():
             assert (pretrain["objective"], pretrain["expectile"], pretrain["reward_scaling"]) == variant[:3], name
             assert pretrain["reward_scale"] == pytest.approx(variant[3]), name
             assert pretrain["steps"] == 100_000  # the paper's pretraining steps
+            # MICo masks terminal pairs (it diverges on hopper without); SimSR keeps the paper's unmasked loss
+            assert pretrain.get("terminal_mask", False) == (variant[0] == "mico"), name
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -205,6 +206,12 @@ class BisimPretrainer:
                                                     gamma, beta, terminal_mask, source=dataset.source)
         if batch_size <= 0 or not 0.0 < target_update <= 1.0:
             raise ValueError(f"expected batch_size > 0 and target_update in (0, 1], got {batch_size} and {target_update}")
+        n_terminals = int(np.count_nonzero(dataset.terminals))
+        if self.objective.name == "mico" and not terminal_mask and n_terminals:
+            warnings.warn(f"{dataset.source}: MICo without terminal_mask on a dataset with {n_terminals} terminal "
+                          "transitions; MICo's distance is unbounded and bootstrapping through terminal next states can "
+                          "diverge (on hopper-medium-v5 the feature norm went from 9 to 3e4 in 10k steps, see "
+                          "benchmarks/mico_stability.py): pass terminal_mask=True", UserWarning, stacklevel=2)
         self.batch_size = int(batch_size)
         self.learning_rate = float(learning_rate)
         self.target_update = float(target_update)
