@@ -13,8 +13,8 @@ departure from the paper: without it MICo diverges on hopper, see ``benchmarks/m
 ``d3rlpy_td3bc`` (d3rlpy's TD3PlusBC on the same raw states, run in ``benchmarks/.venv-d3rlpy`` by
 ``benchmarks/d3rlpy_runner.py``; made by ``benchmarks/setup_d3rlpy.sh``, skipped with a message when it is missing).
 
-Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 9 to 14 min
-each measured on a busy 2-core machine, about 6 core-hours, so about 3 hours with ``--workers 2`` on 2 idle cores;
+Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 5 to 14 min
+each (mean 9.9 min over 33 cells run two at a time on 2 cores), about 7 core-hours: 3.5 hours on 2 cores;
 it resumes cell by cell, and inside a cell from its last checkpoint), ``full`` (the paper's) and ``tiny``
 (tests). Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
