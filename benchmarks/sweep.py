@@ -236,24 +236,23 @@ def _checkpoint_callback(cell: Cell, evaluation: Any, state: dict[str, Any], dia
     every ``protocol.checkpoint_every`` steps (each file written whole, the model first)."""
     from stable_baselines3.common.callbacks import BaseCallback  # SB3 is imported in the workers only
 
+    from sb3_bisim.utils import write_file_atomically
+
     model_path, state_path = checkpoint_paths(cell)
     every, total, eval_freq = cell.protocol.checkpoint_every, cell.protocol.td3bc_steps, cell.protocol.eval_freq
     start = time.perf_counter()
 
     class _Checkpoint(BaseCallback):
+        def _save_model(self, tmp: pathlib.Path) -> None:
+            with open(tmp, "wb") as f:
+                self.model.save(f)
+
         def _on_step(self) -> bool:
             steps = self.model.num_timesteps
             if every and steps % every == 0 and steps % eval_freq == 0 and steps < total:
                 if diagnostics:  # the pretraining's curves, final once TD3+BC runs
                     state["diagnostics"] = _diagnostic_curves(diagnostics)
-                model_path.parent.mkdir(parents=True, exist_ok=True)
-                fd, tmp = tempfile.mkstemp(prefix=f".{model_path.name}.", suffix=".tmp.zip", dir=model_path.parent)
-                os.close(fd)
-                try:
-                    self.model.save(tmp)
-                    os.replace(tmp, model_path)
-                finally:
-                    pathlib.Path(tmp).unlink(missing_ok=True)
+                write_file_atomically(model_path, self._save_model)  # a file object: SB3 adds no ".zip"
                 write_json_atomically(state_path, dict(
                     state, steps=steps, eval=_eval_record(evaluation),
                     wall_time_s=state.get("wall_time_s", 0.0) + time.perf_counter() - start))

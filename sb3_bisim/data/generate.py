@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_bisim.data.dataset import OfflineDataset
-from sb3_bisim.data.registry import DatasetSpec, cached_path, data_dir, get_spec, policy_dir
+from sb3_bisim.data.registry import DatasetSpec, cached_path, data_dir, file_sha256, get_spec, policy_dir
 from sb3_bisim.version import __version__
 
 #: number of env copies stepped together during a rollout
@@ -100,10 +100,6 @@ def load_policy(path: str | os.PathLike, env: gym.Env | None = None) -> MLPPolic
             raise PolicyFileError(f"{path}: policy maps {policy.obs_dim} -> {policy.act_dim} dims, "
                                   f"the env needs {obs_dim} -> {act_dim}")
     return policy
-
-
-def _sha256(path: pathlib.Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 # --------------------------------------------------------------------------- rollouts
@@ -220,7 +216,7 @@ def generate_arrays(spec: DatasetSpec, size: int | None = None, seed: int = 0, p
                              f"{spec.dataset_id} [{p.meta.get('level', '?')}]") for i, (p, n) in enumerate(zip(pols, sizes,
                                                                                                             strict=True))]
             arrays = _concat(parts)
-            meta["policy"] = [dict(file=f.name, sha256=_sha256(f), level=p.meta.get("level"), step=p.meta.get("step"),
+            meta["policy"] = [dict(file=f.name, sha256=file_sha256(f), level=p.meta.get("level"), step=p.meta.get("step"),
                                    eval_normalized_score=p.meta.get("eval_normalized_score"),
                                    eval_mean_return=p.meta.get("eval_mean_return"), algorithm=p.meta.get("algorithm"))
                               for f, p in zip(files, pols, strict=True)]
@@ -252,7 +248,7 @@ def _medium_replay(spec: DatasetSpec, log_path: pathlib.Path, size: int | None) 
         arrays["timeouts"][-1] = True
     side = log_path.with_suffix(".json")
     info = json.loads(side.read_text()) if side.is_file() else {}
-    meta = dict(policy=dict(file=log_path.name, sha256=_sha256(log_path), medium_step=info.get("medium_step")),
+    meta = dict(policy=dict(file=log_path.name, sha256=file_sha256(log_path), medium_step=info.get("medium_step")),
                 algorithm=info.get("algorithm", "TD3"))
     return arrays, meta
 

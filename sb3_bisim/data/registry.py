@@ -173,14 +173,15 @@ def retire_stale(dataset_id: str, path: pathlib.Path) -> str | None:
     """
     reason = stale_reason(dataset_id, path) if path.exists() else None
     if reason is not None:
-        kept = path.with_name(f"{path.stem}.stale-{_short_sha(path)}{path.suffix}")
+        kept = path.with_name(f"{path.stem}.stale-{file_sha256(path, 8)}{path.suffix}")
         path.rename(kept)
         warnings.warn(f"{path}: {reason}; the old file is kept as {kept.name} and {dataset_id} is made again from the "
                       "bundled policy", UserWarning, stacklevel=3)
     return reason
 
 
-def _short_sha(path: pathlib.Path, n: int = 8) -> str:
+def file_sha256(path: pathlib.Path, n: int = 64) -> str:
+    """The SHA-256 of a file's bytes, hex, cut to ``n`` characters."""
     return hashlib.sha256(path.read_bytes()).hexdigest()[:n]
 
 
@@ -224,7 +225,7 @@ def stale_reason(dataset_id: str, path: str | os.PathLike, policies: pathlib.Pat
         return None
     for f in spec.policy_files:
         name = pathlib.PurePath(f).name
-        if name in recorded and recorded[name] != _short_sha(folder / f, 64):
+        if name in recorded and recorded[name] != file_sha256(folder / f):
             return (f"made with another {name} (sha256 {recorded[name][:8]}) than the bundled one "
-                    f"({_short_sha(folder / f)})")
+                    f"({file_sha256(folder / f, 8)})")
     return None
