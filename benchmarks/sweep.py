@@ -14,7 +14,7 @@ departure from the paper: without it MICo diverges on hopper, see ``benchmarks/m
 ``benchmarks/d3rlpy_runner.py``; made by ``benchmarks/setup_d3rlpy.sh``, skipped with a message when it is missing).
 
 Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 5 to 14 min
-each (mean 9.9 min over 33 cells run two at a time on 2 cores), about 7 core-hours: 3.5 hours on 2 cores;
+each (mean 9.5 min over the 42 cells run two at a time on 2 cores), 6.7 core-hours: about 3.4 hours on 2 cores;
 it resumes cell by cell, and inside a cell from its last checkpoint), ``full`` (the paper's) and ``tiny``
 (tests). Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
