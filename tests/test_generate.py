@@ -196,6 +196,24 @@ def test_size_and_seed_and_determinism(tmp_path) -> None:
     assert arrays_hash(_arrays(r)) == arrays_hash(_arrays(r2))
 
 
+def test_progress_bar_counts_up_to_the_size(monkeypatch) -> None:
+    import tqdm.auto
+
+    from sb3_bisim.data.generate import rollout
+
+    bars = []
+
+    class Recording(tqdm.auto.tqdm):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            bars.append(self)
+
+    monkeypatch.setattr(tqdm.auto, "tqdm", Recording)
+    out = rollout("Hopper-v5", None, size=150, seed=0, num_envs=4, progress_bar=True)
+    # four envs finish whole episodes past 150 transitions; the bar still stops at the size
+    assert len(out["rewards"]) == 150 and bars[0].total == 150 and bars[0].n == 150
+
+
 def test_minari_export_reads_back(tmp_path) -> None:
     path = make_dataset("hopper-random-v5", size=300, format="minari", progress_bar=False)
     assert path == tmp_path / "minari" / "sb3-bisim" / "hopper" / "random-n300-s0-v5"

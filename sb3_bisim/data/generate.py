@@ -164,7 +164,7 @@ def rollout(env_id: str, policy: Callable[[np.ndarray], np.ndarray] | None, size
                 length = int(t[i]) + 1
                 finished.append({k: v[i, :length].copy() for k, v in buf.items()})
                 total += length
-                bar.update(length)
+                bar.update(max(0, min(length, size - bar.n)))  # episodes finishing past `size` are cut
             t = np.where(done, 0, t + 1)
             if t.max() >= t_max:
                 raise RuntimeError(f"{env_id}: an episode outlasted its time limit of {t_max} steps")
