@@ -196,6 +196,25 @@ def test_size_and_seed_and_determinism(tmp_path) -> None:
     assert arrays_hash(_arrays(r)) == arrays_hash(_arrays(r2))
 
 
+# Recorded on x86_64 with numpy 2.4 and mujoco 4.0.1: a change of seeding, of the rollout or of the file layout
+# changes these. The random actions come from numpy alone; the whole file also depends on MuJoCo's build.
+GOLDEN_RANDOM_ACTIONS = "99b3afa24e0c601848cabc3c4fe90b1d02e202c1a46f6168507c827589880635"
+GOLDEN_RANDOM_ARRAYS = {("4.0.1", "x86_64"): "219cf2b1f0a84be0a4aa2ea39fd7d23041682bc218d54c7dee108d4cefb9fcc4"}
+
+
+def test_random_level_matches_its_recorded_hash(tmp_path) -> None:
+    import platform
+
+    import mujoco
+
+    d = load_dataset(make_dataset("hopper-random-v5", size=321, seed=3, out=tmp_path / "r.hdf5", progress_bar=False))
+    assert arrays_hash({"actions": d.actions}) == GOLDEN_RANDOM_ACTIONS
+    golden = GOLDEN_RANDOM_ARRAYS.get((mujoco.__version__, platform.machine()))
+    if golden is None:
+        pytest.skip(f"no recorded hash of the whole file for mujoco {mujoco.__version__} on {platform.machine()}")
+    assert arrays_hash(_arrays(d)) == golden
+
+
 def test_progress_bar_counts_up_to_the_size(monkeypatch) -> None:
     import tqdm.auto
 
