@@ -49,8 +49,11 @@ def _policy_score(meta: dict) -> str:
                 continue
             text = f"{p['eval_normalized_score']:.1f} @ {p['step'] // 1000}k"
             side = policy_dir() / pathlib.Path(p["file"]).with_suffix(".json")
-            if side.is_file() and json.loads(side.read_text()).get("final") is False:
+            exported = json.loads(side.read_text()) if side.is_file() else {}
+            if exported.get("final") is False:
                 text += " (best so far, training goes on)"
+            elif exported.get("final") and exported.get("trained_steps"):
+                text += f" (best of {exported['trained_steps'] / 1e6:.2g}M steps)"
             parts.append(text)
         return " / ".join(parts)
     if isinstance(pol, dict) and pol.get("medium_step") is not None:

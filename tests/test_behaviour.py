@@ -168,6 +168,29 @@ def test_command_line_train_and_status(tmp_path, monkeypatch, capsys) -> None:
     assert "steps      500" in out and "medium-replay" in out and "not started" in out
 
 
+def test_finalize_marks_the_expert_final_and_training_clears_it(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setitem(bh.MEDIUM_TARGET, "hopper", -1e9)
+    args = ["--out", str(tmp_path / "runs"), "--policy-dir", str(tmp_path / "pol")]
+    train = ["train", "--envs", "hopper", "--chunk", "100", "--chunk-after-medium", "100", "--eval-freq", "100",
+             "--eval-episodes", "1", "--no-commit", *args]
+    with pytest.raises(SystemExit):  # nothing trained yet: a clear error naming the state file
+        bh.main(["finalize", "--envs", "hopper", "--no-commit", *args])
+    assert "state.json: hopper has no medium and expert policy yet" in capsys.readouterr().err
+    assert bh.main([*train[:3], "--total-steps", "200", *train[3:]]) == 0
+    expert = tmp_path / "pol" / "hopper-expert"
+    weights = expert.with_suffix(".pt").read_bytes()
+    assert json.loads(expert.with_suffix(".json").read_text())["final"] is False
+    assert bh.main(["finalize", "--envs", "hopper", "--no-commit", *args]) == 0
+    meta = json.loads(expert.with_suffix(".json").read_text())
+    state = json.loads((tmp_path / "runs" / "hopper" / "state.json").read_text())
+    assert meta["final"] is True and state["final"] is True and state["steps"] == 200 and meta["trained_steps"] == 200
+    assert expert.with_suffix(".pt").read_bytes() == weights  # the weights are unchanged
+    assert f"hopper: final after 200 steps, expert {state['best']['normalized_score']:.1f}" in capsys.readouterr().out
+    # training again: the expert may change, the mark is cleared
+    assert bh.main([*train[:3], "--total-steps", "300", *train[3:]]) == 0
+    assert json.loads(expert.with_suffix(".json").read_text())["final"] is False
+
+
 def test_sac_run_resumes_and_exports(tmp_path, monkeypatch) -> None:
     monkeypatch.setitem(bh.MEDIUM_TARGET, "hopper", -1e9)
     args = ["--envs", "hopper", "--chunk", "100", "--eval-freq", "100", "--eval-episodes", "1", "--no-commit",

@@ -449,6 +449,7 @@ class BehaviourRun:
 
         t0 = time.time()
         start = self.model.num_timesteps
+        self.state["final"] = False  # training goes on: a finalized expert may be replaced
         self.model.learn(steps, reset_num_timesteps=False, callback=_Eval())
         done = self.model.num_timesteps - start
         print(f"[{self.key}] {self.model.num_timesteps} steps ({done / (time.time() - t0):.1f} steps/s)", flush=True)
@@ -515,7 +516,8 @@ class BehaviourRun:
         # expert: the best evaluation, once it is beyond the medium checkpoint
         if best is not None and best["step"] >= medium["step"]:
             meta = json.loads((self.dir / "best_actor.json").read_text())
-            meta["final"] = False  # training still going: the expert may improve
+            meta["final"] = bool(self.state.get("final", False))  # False: training goes on, the expert may improve
+            meta["trained_steps"] = self.steps  # the best of how many env steps
             shutil.copyfile(self.dir / "best_actor.pt", self.policy_dir / f"{self.key}-expert.pt")
             (self.policy_dir / f"{self.key}-expert.json").write_text(json.dumps(meta, indent=2) + "\n")
         replay_path = self.policy_dir / f"{self.key}-medium-replay.npz"
@@ -600,6 +602,37 @@ def train(envs: list[str], total_steps: int, chunk: int, out: Path, eval_freq: i
     print("all runs reached", total_steps, "steps", flush=True)
 
 
+def finalize(envs: list[str], out: Path, policy_dir: Path = POLICY_DIR, commit: bool = True) -> list[str]:
+    """Declare the behaviour policies of ``envs`` final: training has ended, the exported expert is the best reached.
+
+    The exported ``<env>-expert.json`` then says ``"final": true`` (the dataset table stops saying "training goes
+    on"); the weights are unchanged. Resuming ``train`` later clears the mark again.
+
+    :param envs: env keys
+    :param out: folder of the runs
+    :param policy_dir: the exported policies' folder
+    :param commit: commit the run folders and the exported policies
+    :return: one line per env: its steps and its expert's score
+    """
+    lines, paths = [], []
+    for key in envs:
+        run = BehaviourRun(key, Path(out) / key, policy_dir=policy_dir)
+        if run.state.get("medium") is None or run.state.get("best") is None:
+            raise ValueError(f"{run.dir / 'state.json'}: {key} has no medium and expert policy yet; "
+                             f"train it first (python -m sb3_bisim.data.behaviour train --envs {key})")
+        run.state["final"] = True
+        tmp_state = run.dir / "state.json.tmp"
+        tmp_state.write_text(json.dumps(run.state, indent=1) + "\n")
+        os.replace(tmp_state, run.dir / "state.json")
+        run.export_policies()
+        best = run.state["best"]
+        lines.append(f"{key}: final after {run.steps} steps, expert {best['normalized_score']:.1f} @ {best['step']}")
+        paths.append(run.dir / "state.json")
+    if commit:
+        git_commit([*paths, policy_dir], "behaviour: " + "; ".join(lines))
+    return lines
+
+
 def status(out: Path, policy_dir: Path = POLICY_DIR) -> str:
     """A per-env summary: steps, latest and best evaluation, which levels exist.
 
@@ -627,7 +660,7 @@ def status(out: Path, policy_dir: Path = POLICY_DIR) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command line: ``train`` and ``status``."""
+    """Command line: ``train``, ``finalize`` and ``status``."""
     parser = argparse.ArgumentParser(prog="python -m sb3_bisim.data.behaviour", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("train", help="train (or resume) the behaviour policies")
@@ -645,6 +678,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--algo", nargs="+", default=["td3"], metavar="ALGO|ENV=ALGO",
                    help="algorithm of new runs (td3 or sac), for all envs or per env, e.g. 'td3 hopper=sac'; "
                         "a resumed run keeps its own")
+    f = sub.add_parser("finalize", help="mark the behaviour policies of envs final (training has ended)")
+    f.add_argument("--envs", nargs="+", required=True, choices=list(ENV_IDS))
+    f.add_argument("--out", type=Path, default=Path("behaviour_runs"))
+    f.add_argument("--policy-dir", type=Path, default=POLICY_DIR)
+    f.add_argument("--no-commit", action="store_true", help="do not git-commit the result")
     s = sub.add_parser("status", help="print the training status")
     s.add_argument("--out", type=Path, default=Path("behaviour_runs"))
     s.add_argument("--policy-dir", type=Path, default=POLICY_DIR)
@@ -666,6 +704,11 @@ def main(argv: list[str] | None = None) -> int:
         train(args.envs, args.total_steps, args.chunk, args.out, args.eval_freq, args.eval_episodes, args.seed,
               commit=not args.no_commit, policy_dir=args.policy_dir, chunk_after_medium=args.chunk_after_medium,
               algo=algos)
+    elif args.command == "finalize":
+        try:
+            print("\n".join(finalize(args.envs, args.out, args.policy_dir, commit=not args.no_commit)))
+        except ValueError as error:
+            parser.error(str(error))
     else:
         print(status(args.out, args.policy_dir))
     return 0
