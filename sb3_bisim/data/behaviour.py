@@ -10,6 +10,7 @@ checkpoints under ``behaviour_runs/``)::
 (``--algo`` only matters for runs that do not exist yet: a resumed run keeps the algorithm in its ``state.json``.)
 
     python -m sb3_bisim.data.behaviour status
+    python -m sb3_bisim.data.behaviour finalize --envs hopper   # training has ended: the expert is final
 
 What it does, per env (HalfCheetah-v5, Hopper-v5, Walker2d-v5):
 
@@ -28,7 +29,8 @@ What it does, per env (HalfCheetah-v5, Hopper-v5, Walker2d-v5):
   run folder and the exported policies after every chunk (20k steps until an env has its medium
   policy, then 50k: each commit carries a ~3 MB model);
 - *medium* = the first evaluation whose normalised score reaches the D4RL medium level (minus a
-  small tolerance), frozen once chosen; *expert* = the best evaluation so far;
+  small tolerance), frozen once chosen; *expert* = the best evaluation so far (its exported ``.json``
+  says ``"final": false`` until ``finalize`` declares the training over);
 - exports the deterministic actors to ``sb3_bisim/data/policies/<env>-{medium,expert}.pt`` (+ ``.json``)
   and the training log up to the medium checkpoint to ``<env>-medium-replay.npz``.
 """
