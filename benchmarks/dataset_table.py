@@ -53,7 +53,7 @@ def _policy_score(meta: dict) -> str:
             if exported.get("final") is False:
                 text += " (best so far, training goes on)"
             elif exported.get("final") and exported.get("trained_steps"):
-                text += f" (best of {exported['trained_steps'] / 1e6:.2g}M steps)"
+                text += f" (best of {exported['trained_steps'] // 1000}k steps)"
             parts.append(text)
         return " / ".join(parts)
     if isinstance(pol, dict) and pol.get("medium_step") is not None:
