@@ -501,10 +501,14 @@ class BehaviourRun:
             writer.writeheader()
             writer.writerows(self.state["evals"])
         os.replace(self.dir / "eval.csv.tmp", self.dir / "eval.csv")
+        self.write_state()
+        self.export_policies()
+
+    def write_state(self) -> None:
+        """Write ``state.json`` atomically (a temporary file, then a rename)."""
         tmp_state = self.dir / "state.json.tmp"
         tmp_state.write_text(json.dumps(self.state, indent=1) + "\n")
         os.replace(tmp_state, self.dir / "state.json")
-        self.export_policies()
 
     def export_policies(self) -> None:
         """Copy the medium / expert actors (and the medium-replay log) into the package's policy folder."""
@@ -623,9 +627,7 @@ def finalize(envs: list[str], out: Path, policy_dir: Path = POLICY_DIR, commit: 
             raise ValueError(f"{run.dir / 'state.json'}: {key} has no medium and expert policy yet; "
                              f"train it first (python -m sb3_bisim.data.behaviour train --envs {key})")
         run.state["final"] = True
-        tmp_state = run.dir / "state.json.tmp"
-        tmp_state.write_text(json.dumps(run.state, indent=1) + "\n")
-        os.replace(tmp_state, run.dir / "state.json")
+        run.write_state()
         run.export_policies()
         best = run.state["best"]
         lines.append(f"{key}: final after {run.steps} steps, expert {best['normalized_score']:.1f} @ {best['step']}")
