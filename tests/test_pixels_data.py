@@ -120,6 +120,31 @@ def test_each_env_renders_in_its_own_context_beside_another_and_after_it_closed(
         b.close()
 
 
+def test_an_env_dropped_without_close_leaves_the_frames_of_the_env_beside_it_intact() -> None:
+    # Gymnasium's viewer destroyed its OpenGL context and left its MuJoCo render context to the garbage collector,
+    # which deleted the GL objects of the same numbers in the env rendering beside it: blank frames from then on
+    # (a sweep's evaluation env of one cell, collected during the next cell's evaluation)
+    import gc
+
+    hopper = _first_frame("Hopper-v5")
+    older = make_pixel_env("HalfCheetah-v5", 32, frame_stack=1)
+    older.reset(seed=0)
+    env = make_pixel_env("Hopper-v5", 32, frame_stack=1)
+    newer = make_pixel_env("Walker2d-v5", 32, frame_stack=1)
+    newer.reset(seed=0)
+    enabled = gc.isenabled()
+    gc.disable()  # collect at a known point
+    try:
+        assert np.array_equal(env.reset(seed=0)[0], hopper)
+        del older, newer  # neither closed; each in reference cycles, as Gymnasium's envs are
+        assert gc.collect() > 0
+        assert np.array_equal(env.reset(seed=0)[0], hopper)
+    finally:
+        if enabled:
+            gc.enable()
+        env.close()
+
+
 # --------------------------------------------------------------------------- frame stacking
 def _episodes_dataset(lengths=(4, 1, 6), k=3, seed=0) -> tuple[ImageDataset, list[np.ndarray]]:
     rng = np.random.default_rng(seed)

@@ -32,6 +32,7 @@ import gymnasium as gym
 import h5py
 import mujoco
 import numpy as np
+from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
 from tqdm.auto import tqdm
 
 from sb3_bisim.data.dataset import OfflineDataset
@@ -100,18 +101,46 @@ class FrameRenderer:
         self.env.close()
 
 
+class _OwnContextViewer(OffScreenViewer):
+    """Gymnasium's offscreen viewer, freeing its MuJoCo render context (framebuffers, textures) in its own OpenGL
+    context.
+
+    Gymnasium's viewer destroys its OpenGL context and leaves the ``MjrContext`` to its destructor, which then deletes
+    the context's OpenGL objects by number in whatever context is current: another env's, whose objects have the same
+    numbers, and whose frames are blank from then on. An env dropped without ``close()`` and collected later did
+    this to the env rendering beside it (the sweep's evaluation envs, one per cell).
+    """
+
+    def free(self) -> None:
+        context, con = getattr(self, "opengl_context", None), getattr(self, "con", None)
+        if context is not None and con is not None and not getattr(self, "_con_freed", False):
+            self._con_freed = True
+            as_current = getattr(context, "as_current", None)  # mujoco's EGL, OSMesa and GLFW contexts have it
+            if as_current is not None:
+                with as_current():  # the previous context is current again afterwards
+                    con.free()
+            else:
+                context.make_current()
+                con.free()
+        super().free()
+
+
 def render_rgb(env: gym.Env, lighting: str = "fast") -> np.ndarray:
     """``env``'s camera image as ``(3, H, W)`` uint8, rendered in ``env``'s own OpenGL context.
 
     Gymnasium's offscreen viewer makes its context current only when it is created (or when one env holds several
     viewers), so with two rendering envs in a process, ``env.render()`` draws with whichever context was made
     current last: another env's (its image, or a blank one once that env is closed, since closing releases the
-    current context). This makes ``env``'s context current before every frame (a no-op when it already is).
+    current context). This makes ``env``'s context current before every frame (a no-op when it already is). The
+    viewer also becomes one that frees its MuJoCo render context in its own OpenGL context (see
+    ``_OwnContextViewer``), so that dropping the env, closed or not, leaves the other envs' frames intact.
 
     :param env: a Gymnasium MuJoCo env made with ``render_mode="rgb_array"``
     :param lighting: ``"fast"`` (shadows and reflections off) or ``"default"``
     """
     viewer = env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
+    if type(viewer) is OffScreenViewer:
+        viewer.__class__ = _OwnContextViewer  # the same object and state, with the safe free()
     viewer.make_context_current()
     if lighting == "fast":
         viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
