@@ -133,6 +133,18 @@ def test_in_td3bc_the_callbacks_log_every_key_and_reuse_the_pretraining_target(h
         assert rows[-1][key] != "", key
 
 
+def test_in_td3bc_with_pretrain_the_callbacks_see_the_pretrained_encoder(hopper_data):
+    # TD3BC(pretrain=...) pretrains before the learn callbacks are initialised: they get the pretraining's objective
+    # and EMA target (initialised first, they took the untrained encoder and the default SimSR objective)
+    pretraining_residual = BisimResidualCallback(every=20, batch_size=64)
+    model = td3bc(hopper_data, pretrain=dict(objective="mico", terminal_mask=True, steps=20,
+                                             callback=[pretraining_residual], **SMALL))
+    residual = BisimResidualCallback(every=10, batch_size=64)
+    model.learn(10, callback=residual)
+    assert residual.objective.name == "mico" and residual.objective == pretraining_residual.objective
+    assert residual.residual_means[0][1] == pytest.approx(pretraining_residual.residual_means[-1][1], abs=1e-6)
+
+
 def test_in_td3bc_without_pretraining_facts_the_residual_uses_simsr_with_rs(hopper_data, tmp_path):
     th.manual_seed(0)
     plain = BisimEncoder(hopper_data.observation_space, features_dim=16, net_arch=(16, 16))

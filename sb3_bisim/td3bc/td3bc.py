@@ -92,7 +92,14 @@ class TD3BC(TD3):
     :param target_noise_clip: limit of the absolute value of the target policy noise
     :param normalize_observations: normalise states with the dataset's mean and std inside the policy
         (when no ``features_extractor_class`` is given in ``policy_kwargs``)
-    :param observation_eps: added to the std of the states, as TD3+BC does
+    :param observation_eps: added to the std of the states, as TD3+BC does (and of the features with
+        ``normalize_features``)
+    :param normalize_features: with a frozen pretrained ``BisimEncoder`` (``pretrain`` or a ``pretrained`` file),
+        normalise its features with their mean and std over the dataset's states (plus ``observation_eps``), as
+        TD3+BC normalises raw states: the statistics are computed once, when the encoder is frozen in, and kept in
+        the encoders (saved with the model). Off by default, as in the authors' pipeline (raw features). MICo's
+        features are a large common offset with little spread, and TD3+BC on them fails where it works on the
+        normalised ones (README, "findings"). The diagnostics callbacks measure phi before the normalisation
     :param reward_scaling: the rewards TD3+BC learns from: None (the raw rewards, default), ``"minmax"``
         (``(r - min) / (max - min)`` over the dataset, the bisimulation objective's RS) or ``"standardize"`` (zero
         mean, unit std). The paper's Algorithm 1 (stage 3) and the authors' shared buffer train TD3+BC on the
@@ -144,6 +151,7 @@ class TD3BC(TD3):
         target_noise_clip: float = 0.5,
         normalize_observations: bool = True,
         observation_eps: float = 1e-3,
+        normalize_features: bool = False,
         reward_scaling: str | None = None,
         pretrain: dict[str, Any] | None = None,
         cache_features: bool = True,
@@ -175,6 +183,7 @@ class TD3BC(TD3):
         self.alpha = alpha
         self.reward_scaling = reward_scaling
         self.normalize_observations = normalize_observations
+        self.normalize_features = bool(normalize_features)
         self.observation_eps = observation_eps
         self.pretrain = dict(pretrain) if pretrain is not None else None
         self.cache_features = cache_features
@@ -238,6 +247,10 @@ class TD3BC(TD3):
             self._pretrained = True
         elif self._pretrained:  # TD3BC.load of a frozen-encoder model: SB3 keeps no requires_grad
             self._freeze_extractors()
+        if self.normalize_features:
+            self._check_feature_normalization()
+            if self._pretrained:
+                self._normalize_features()
         self._gather_polyak_params()
         self._train_logs = _PendingMeans(_TRAIN_LOG_KEYS)
         self._update_fns = {}
@@ -323,6 +336,35 @@ class TD3BC(TD3):
         self._freeze_extractors()
         self._pretrained = True
         self._feature_buffer = None
+        if self.normalize_features:
+            self._normalize_features()
+
+    def _check_feature_normalization(self) -> None:
+        """``normalize_features`` needs a pretrained, frozen ``BisimEncoder`` (or one to pretrain)."""
+        encoder = self.actor.features_extractor
+        if self.pretrain is None and not (self._pretrained and isinstance(encoder, BisimEncoder)):
+            raise ValueError(f"{type(self).__name__}: normalize_features=True normalises the features of a frozen "
+                             "pretrained BisimEncoder: pass pretrain=dict(...) or policy_kwargs=dict("
+                             "features_extractor_class=BisimEncoder, features_extractor_kwargs=dict(pretrained=path)); "
+                             f"the features extractor is a {type(encoder).__name__} that is not (raw states are "
+                             "normalised by normalize_observations)")
+
+    def _normalize_features(self) -> None:
+        """Give the four frozen encoders the features' mean and std over the dataset's states (once: a loaded model
+        keeps its own), and keep them in the policy kwargs so that a saved model rebuilds them."""
+        encoder = self.actor.features_extractor
+        assert isinstance(encoder, BisimEncoder)
+        if encoder.feature_normalizer is None:
+            if self.dataset is None:
+                raise ValueError(f"{type(self).__name__}: normalize_features needs the dataset to compute the features' "
+                                 "statistics: pass dataset=...")
+            mean, std = encoder.feature_statistics(self.dataset.observations, eps=self.observation_eps)
+            for extractor in self._extractors():
+                extractor.set_feature_normalization(mean, std)  # type: ignore[operator]
+            self._feature_buffer = None
+        kwargs = dict(self.policy_kwargs.get("features_extractor_kwargs") or {})
+        kwargs.update(feature_mean=encoder.config["feature_mean"], feature_std=encoder.config["feature_std"])
+        self.policy_kwargs["features_extractor_kwargs"] = kwargs
 
     def _frozen_encoder(self) -> BisimEncoder | None:
         """The actor's encoder when all four extractors are the same frozen ``BisimEncoder`` (so features can be cached)."""
@@ -396,11 +438,16 @@ class TD3BC(TD3):
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        if self.pretrain is not None and not self._pretrained:
-            self._run_pretraining(progress_bar)
         if self._feature_buffer is None:
             self._build_feature_cache()
         return result
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        # the pretraining step runs here, once SB3 has set up the logger and before the callbacks are initialised:
+        # the callbacks then see the pretrained, frozen encoder (its objective, EMA target, feature normalisation)
+        if self.pretrain is not None and not self._pretrained:
+            self._run_pretraining(progress_bar)
+        return super()._init_callback(callback, progress_bar)
 
     def collect_rollouts(  # type: ignore[override]
         self,
