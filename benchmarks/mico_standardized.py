@@ -7,7 +7,10 @@ cell's settings (seed, steps, batch: the same encoder as the cell, pretraining b
 trains TD3+BC for the cell's 50k steps on the features standardised with the dataset's per-dimension mean and std
 (std + 1e-3, so that always-zero dimensions stay 0), evaluating as the cell does (every 10k steps over 5 episodes,
 10 at the end, the env seeded with seed + step), and prints the scores beside the cell's. The standardisation is
-this experiment's, not the package's (frozen features reach TD3+BC as they are, as in the authors' pipeline).
+the package's ``TD3BC(normalize_features=True)`` (off by default: frozen features reach TD3+BC as they are, as in
+the authors' pipeline); the sweep's ``_norm`` variants (protocol ``normalized``) run it on more datasets and seeds.
+The JSON files in ``benchmarks/results`` came from this script's first version (commit 95a8ceb), which computed the
+same statistics in float32 with numpy in a subclass of ``BisimEncoder`` of its own.
 
     OMP_NUM_THREADS=1 python benchmarks/mico_standardized.py --variant mico_ebs \\
         --json benchmarks/results/mico_standardized_ebs.json
@@ -24,7 +27,6 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 
 from sb3_bisim import TD3BC, load_dataset, pretrain_encoder
 from sb3_bisim.callbacks import NormalizedScoreEvalCallback
@@ -36,20 +38,11 @@ from sb3_bisim.variants import ALL_VARIANTS
 HERE = pathlib.Path(__file__).resolve().parent
 
 
-class StandardizedEncoder(BisimEncoder):
-    """A frozen :class:`BisimEncoder` whose features are ``(z - feature_mean) / feature_std`` (this experiment only)."""
-
-    def __init__(self, observation_space: spaces.Box, feature_mean: list[float] | None = None,
-                 feature_std: list[float] | None = None, **kwargs: Any):
-        super().__init__(observation_space, **kwargs)
-        # plain tensors, not buffers: the encoder's own weights and its file stay those of a BisimEncoder
-        d = self.features_dim
-        self.feature_mean = th.as_tensor(feature_mean if feature_mean is not None else [0.0] * d, dtype=th.float32)
-        self.feature_std = th.as_tensor(feature_std if feature_std is not None else [1.0] * d, dtype=th.float32)
-
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        z = super().forward(observations)
-        return (z - self.feature_mean.to(z.device)) / self.feature_std.to(z.device)
+def raw_features(encoder: BisimEncoder, observations: np.ndarray) -> np.ndarray:
+    """phi(s) of every state, before the normalisation."""
+    with th.no_grad():
+        return th.cat([encoder.raw_features(th.as_tensor(chunk, dtype=th.float32))
+                       for chunk in np.array_split(observations, 20)]).numpy()
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -66,20 +59,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     start = time.perf_counter()
     encoder = pretrain_encoder(data, steps=args.pretrain_steps, seed=args.seed, device="cpu",
                                **dict(ALL_VARIANTS[args.variant].pretrain or {}))
-    with th.no_grad():
-        features = th.cat([encoder(th.as_tensor(chunk, dtype=th.float32))
-                           for chunk in np.array_split(data.observations, 20)]).numpy()
-    mean, std = features.mean(axis=0), features.std(axis=0) + 1e-3
     with tempfile.TemporaryDirectory() as tmp:
         path = pathlib.Path(tmp) / "encoder.pt"
         encoder.save(path)
         evaluation = NormalizedScoreEvalCallback(data.env_id, eval_freq=10_000, n_eval_episodes=5, seed=args.seed)
-        model = TD3BC("MlpPolicy", data.env_id, dataset=data, seed=args.seed, device="cpu", policy_kwargs=dict(
-            features_extractor_class=StandardizedEncoder,
-            features_extractor_kwargs=dict(pretrained=str(path), feature_mean=mean.tolist(), feature_std=std.tolist())))
+        model = TD3BC("MlpPolicy", data.env_id, dataset=data, seed=args.seed, device="cpu", normalize_features=True,
+                      policy_kwargs=dict(features_extractor_class=BisimEncoder,
+                                         features_extractor_kwargs=dict(pretrained=str(path))))
+        policy_encoder = model.actor.features_extractor
+        features = raw_features(policy_encoder, data.observations)
         model.learn(args.steps, callback=evaluation)
         with th.no_grad():  # what the policy sees: standardised features
-            seen = model.actor.features_extractor(th.as_tensor(data.observations[:5000], dtype=th.float32)).numpy()
+            seen = policy_encoder(th.as_tensor(data.observations[:5000], dtype=th.float32)).numpy()
         curve = list(evaluation.normalized_scores)  # every 10k steps, 5 episodes
         evaluation.n_eval_episodes = 10  # the cell's final evaluation: 10 episodes at the last step
         final = evaluation.evaluate()[1]

@@ -16,7 +16,7 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
 - ``curves_<dataset>.png``: normalised score against TD3+BC steps, mean +- standard error over seeds, per variant;
 - ``diagnostics_<dataset>.png``: effective dimension (srank) and bisimulation residual against pretraining steps.
 
-    python benchmarks/report.py [--protocol mini|paper12|ablations|representations]
+    python benchmarks/report.py [--protocol mini|paper12|ablations|representations|normalized]
                                 [--results benchmarks/results/sweep] [--out DIR]
 """
 
@@ -354,6 +354,13 @@ CLAIMS: tuple[tuple[str, str, str, str, str], ...] = (
        "Table 2 (pixels; here states)") for baseline, label in _BASELINE_LABELS),
     *((f"SimSR+RS+EBS (no dynamics) at or above {label}", "simsr_rs_ebs", baseline, "not_below",
        "Table 2 (pixels; here states)") for baseline, label in _BASELINE_LABELS),
+    # not the paper's: the README's finding on the features' scale (protocol normalized)
+    ("normalised features improve MICo", "mico_norm", "mico", "greater", "ours (feature scale)"),
+    ("normalised features improve MICo+EBS", "mico_ebs_norm", "mico_ebs", "greater", "ours (feature scale)"),
+    ("normalised features do not hurt SimSR+RS+EBS", "simsr_rs_ebs_norm", "simsr_rs_ebs", "not_below",
+     "ours (feature scale)"),
+    ("MICo+EBS on normalised features at or above TD3BC", "mico_ebs_norm", "td3bc", "not_below",
+     "ours (feature scale)"),
 )
 #: an "equal" claim holds when the mean difference is within this many normalised points and within 2 SE of 0
 EQUAL_TOLERANCE = 5.0

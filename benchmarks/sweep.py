@@ -178,6 +178,15 @@ PROTOCOLS: dict[str, Protocol] = {
                                 checkpoint_every=10_000, final_eval_episodes=10,
                                 variants=("curl", "driml", "homer", "inverse", "simsr_full", "mico_dyn", "simsr_rs_ebs",
                                           "td3bc")),
+    "normalized": Protocol("normalized", ("halfcheetah-medium-replay-v5", "halfcheetah-expert-v5", "hopper-medium-v5",
+                                          "walker2d-medium-v5"), (0, 1, 2), 200_000, 10_000, 50_000, 10_000, 5, 500,
+                           note="not the paper's: TD3BC on the frozen features normalised with their dataset mean and "
+                           "std (the _norm variants) against the same encoders unnormalised (the paper12 cells, reused)"
+                           ", where MICo or SimSR+RS+EBS fell below TD3BC in paper12 and on two where they did not; "
+                           "paper12's steps and evaluation",
+                           checkpoint_every=10_000, final_eval_episodes=10,
+                           variants=("mico_norm", "mico_ebs_norm", "simsr_rs_ebs_norm", "mico", "mico_ebs",
+                                     "simsr_rs_ebs", "td3bc")),
     # the pixel half: DrQ+BC cells (sb3_bisim.variants.PIXEL_VARIANTS); seconds_per_step from PIXELS.md's
     # measurements here (one thread, batch 256, 64 px) and from a smoke cell (32 px, batch 32, widths 64)
     "pixels": Protocol("pixels", _PIXELS8, (0, 1, 2), 100_000, 100_000, 550_000, 50_000, 10, 10_000,
@@ -343,10 +352,17 @@ def _run_sb3_bisim(cell: Cell) -> dict[str, Any]:
     result = run_train(config, run_folder(cell))
     record: dict[str, Any] = {"eval": result.evaluations, "pretrain_settings": config.pretrain, **result.diagnostics,
                               "wall_time_before_resume_s": 0.0, "td3bc_wall_time_s": result.wall_time_s}
+    if config.pretrain is not None:
+        record["pretrain_wall_time_s"] = result.pretrain_wall_time_s
+    if config.pretrain is None or result.pretrain_wall_time_s is not None:
+        # both stages' seconds, earlier (interrupted) attempts included
+        record["cell_wall_time_s"] = (result.pretrain_wall_time_s or 0.0) + result.wall_time_s
     if config.algo != "td3bc":  # the model's real settings (the record's "td3bc" entry describes TD3BC's defaults)
         record.update(algo=config.algo, model_settings=config.td3bc)
     if result.resumed_at:
         record["resumed_at"] = result.resumed_at
+    if result.pretrain_resumed_at:
+        record["pretrain_resumed_at"] = result.pretrain_resumed_at
     return record
 
 
@@ -475,7 +491,9 @@ def _run_cell(cell: Cell, name: str, d3rlpy_python: str | None, write: bool) -> 
         if write:
             write_outcome(cell, failure)
         return failure
-    wall = time.perf_counter() - start + result.get("wall_time_before_resume_s", 0.0)
+    # the stages' own accumulated seconds when known (a resumed cell's earlier attempts count), else this attempt's
+    wall = result.pop("cell_wall_time_s", None) or time.perf_counter() - start + result.get("wall_time_before_resume_s",
+                                                                                             0.0)
     scores = result["eval"]["normalized_scores"]
     payload = {
         "protocol": cell.protocol.name, "dataset": cell.dataset, "variant": cell.variant, "seed": cell.seed,
@@ -579,7 +597,10 @@ def estimate_cost(cells: Sequence[Cell], out_root: str | os.PathLike) -> tuple[f
             record = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if "final_normalized_score" in record and not record.get("resumed_at") and record.get("wall_time_s"):
+        # a cell resumed in its pretraining before the stages kept their seconds has a wall time shorter than its
+        # TD3BC stage: it counted only its last attempt
+        complete = record.get("wall_time_s", 0.0) >= record.get("td3bc_wall_time_s", 0.0)
+        if "final_normalized_score" in record and not record.get("resumed_at") and record.get("wall_time_s") and complete:
             records.append(record)
     measured = {r["variant"] for r in records}
     priors = [c for c in cells if c.protocol.seconds_per_step is not None and c.variant not in measured]

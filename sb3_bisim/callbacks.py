@@ -116,6 +116,25 @@ def _bisim_model_parts(model: Any) -> tuple[th.nn.Module, OfflineDataset]:
     return encoder, dataset
 
 
+class _RawFeatures(th.nn.Module):
+    """A ``BisimEncoder``'s phi(s) before TD3BC's feature normalisation (``normalize_features``): what the
+    diagnostics measure. Shares the encoder's weights."""
+
+    def __init__(self, encoder: BisimEncoder):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.encoder.raw_features(observations)
+
+
+def _representation(encoder: th.nn.Module) -> th.nn.Module:
+    """The module whose output the diagnostics measure: phi itself for a feature-normalised ``BisimEncoder``."""
+    if isinstance(encoder, BisimEncoder) and encoder.feature_normalizer is not None:
+        return _RawFeatures(encoder)
+    return encoder
+
+
 def _fixed_rows(n_rows: int, size: int, seed: int) -> np.ndarray:
     """``size`` row indices drawn once from a seeded generator (all rows, in order, when there are fewer)."""
     if n_rows <= size:
@@ -163,7 +182,8 @@ class EffectiveDimensionCallback(_PeriodicDiagnostic):
     (the number of eigenvalues of ``Z^T Z`` above 1e-3, BPR's count, Zang et al. 2023; it depends on the batch
     size, which is fixed here). The paper's reward-scaling figure shows SimSR's collapse without RS with it.
     Works in ``pretrain_encoder`` (the online encoder) and in ``TD3BC.learn`` (``model.actor.features_extractor``,
-    whatever extractor it is: for the plain normaliser these are the normalised states). Also evaluates once at the
+    whatever extractor it is: for the plain normaliser these are the normalised states; for a ``BisimEncoder`` the
+    representation phi, before TD3BC's ``normalize_features`` when it is on). Also evaluates once at the
     start of training. The values are kept in ``effective_dims`` and ``effective_dims_eig`` as (step, value) lists.
 
     :param every: evaluate every ``every`` steps (gradient steps; counted by ``model.num_timesteps``)
@@ -187,7 +207,7 @@ class EffectiveDimensionCallback(_PeriodicDiagnostic):
 
     def _init_callback(self) -> None:
         encoder, dataset = _bisim_model_parts(self.model)
-        self._encoder = encoder
+        self._encoder = _representation(encoder)
         rows = _fixed_rows(len(dataset), self.n_samples, self.seed)
         self._observations = th.as_tensor(dataset.observations[rows], dtype=th.float32, device=_encoder_device(encoder))
 
@@ -222,7 +242,8 @@ class BisimResidualCallback(_PeriodicDiagnostic):
       residual measures how far the current features are from the fixed point of the operator). The objective is
       the one in the encoder's metadata when it came from ``pretrain_encoder``, else ``objective`` or, by default,
       SimSR with RS (min-max rewards of ``model.dataset``, ``reward_scale = 1 - gamma``, gamma 0.99, expectile 0.5).
-      A frozen encoder gives the same residual at every evaluation.
+      A frozen encoder gives the same residual at every evaluation. With ``TD3BC(normalize_features=True)`` the
+      residual is that of phi, before the feature normalisation (the objective's distances are on phi).
     - For an encoder pretrained with a non-bisimulation objective (CURL, DRIML, HOMER, the inverse model), and no
       ``objective`` given, the residual does not apply: a warning says so once and nothing is logged (the lists
       stay empty, :meth:`evaluate` returns None). In ``TD3BC.learn`` an explicit ``objective`` is evaluated anyway
@@ -269,14 +290,16 @@ class BisimResidualCallback(_PeriodicDiagnostic):
             trained_with = encoder.metadata.get("objective")
             if self.objective is None and trained_with in REPRESENTATION_OBJECTIVES:
                 return self._not_applicable(trained_with)
-            target = encoder.make_target() if encoder.target_state_dict is not None else encoder
+            target = encoder.make_target() if encoder.target_state_dict is not None else _representation(encoder)
             objective = self.objective
             if objective is None and "reward_divisor" in encoder.metadata:
                 objective = BisimObjective.from_dict(encoder.metadata)
             if objective is None:
                 objective = BisimObjective.for_rewards(dataset.rewards, "simsr", expectile=0.5, reward_scaling="minmax",
                                                        gamma=0.99, source=dataset.source)
-        self._encoder, self._target, self.objective = encoder, target, objective
+        # the residual is phi's: a feature-normalised encoder is measured before its normalisation (the target
+        # from make_target has none)
+        self._encoder, self._target, self.objective = _representation(encoder), target, objective
         device = _encoder_device(encoder)
         rows = _fixed_rows(len(dataset), self.batch_size, self.seed)
         as_tensor = dict(dtype=th.float32, device=device)

@@ -209,12 +209,14 @@ class PretrainResult:
     :param encoder_path: ``<out>/encoder.pt``
     :param diagnostics: the effective-dimension and residual curves, ``{name: {"steps": [...], "values": [...]}}``
     :param resumed_at: the steps this run was resumed at (empty for an uninterrupted run)
+    :param wall_time_s: seconds spent in this and earlier (interrupted) attempts of the pretraining
     """
 
     encoder: BisimEncoder
     encoder_path: pathlib.Path
     diagnostics: dict[str, dict[str, list]]
     resumed_at: list[int]
+    wall_time_s: float = 0.0
 
 
 @dataclasses.dataclass
@@ -227,6 +229,9 @@ class TrainResult:
     :param diagnostics: the pretraining's curves (empty without pretraining)
     :param resumed_at: the steps this run (its TD3BC stage) was resumed at
     :param wall_time_s: seconds spent in this and earlier (interrupted) attempts of the TD3BC stage
+    :param pretrain_wall_time_s: the same for the pretraining stage (None without one, or when its run folder
+        predates this record)
+    :param pretrain_resumed_at: the steps the pretraining stage was resumed at
     """
 
     model: TD3BC
@@ -235,6 +240,8 @@ class TrainResult:
     diagnostics: dict[str, dict[str, list]]
     resumed_at: list[int]
     wall_time_s: float
+    pretrain_wall_time_s: float | None = None
+    pretrain_resumed_at: list[int] = dataclasses.field(default_factory=list)
 
     @property
     def final_normalized_score(self) -> float | None:
@@ -461,15 +468,22 @@ class _PretrainCheckpoint(BaseCallback):
     """
 
     def __init__(self, trainer: BisimPretrainer, path: pathlib.Path, sidecar: pathlib.Path, every: int,
-                 callbacks: Sequence[BaseCallback], total: int):
+                 callbacks: Sequence[BaseCallback], total: int, wall_time_s: float = 0.0):
         super().__init__()
         self.trainer, self.path, self.sidecar, self.every = trainer, path, sidecar, every
         self.callbacks, self.total = callbacks, total
+        self.wall_time_s = wall_time_s  # of the earlier attempts
+        self._start = time.perf_counter()
+
+    def elapsed(self) -> float:
+        """Seconds of pretraining so far, earlier (interrupted) attempts included."""
+        return self.wall_time_s + time.perf_counter() - self._start
 
     def _on_step(self) -> bool:
         step = self.trainer.num_timesteps
         if self.every and step % self.every == 0 and step < self.total:
-            write_json_atomically(self.sidecar, {"steps": step, "callbacks": _histories(self.callbacks)})
+            write_json_atomically(self.sidecar, {"steps": step, "callbacks": _histories(self.callbacks),
+                                                 "wall_time_s": self.elapsed()})
             self.trainer.save_checkpoint(self.path)
         return True
 
@@ -521,6 +535,7 @@ def run_pretrain(config: PretrainConfig, out: str | os.PathLike, *, dataset: Off
             if trainer.is_bisimulation:  # the residual is a bisimulation objective's (a baseline has none)
                 diagnostics.append(BisimResidualCallback(config.diagnostics_every))
         resumed_at: list[int] = []
+        saved: dict[str, Any] = {}
         if resume:
             trainer.load_checkpoint(checkpoint)
             saved = _read_json(sidecar) or {}
@@ -529,17 +544,19 @@ def run_pretrain(config: PretrainConfig, out: str | os.PathLike, *, dataset: Off
             _replay_csv(logger, old_rows, trainer.num_timesteps, "bisim/steps")
             resumed_at = [trainer.num_timesteps]
             print(f"resuming from {checkpoint} at pretraining step {trainer.num_timesteps}")
-        saver = _PretrainCheckpoint(trainer, checkpoint, sidecar, config.checkpoint_freq, diagnostics, config.steps)
+        saver = _PretrainCheckpoint(trainer, checkpoint, sidecar, config.checkpoint_freq, diagnostics, config.steps,
+                                    wall_time_s=float(saved.get("wall_time_s", 0.0)))
         encoder = trainer.learn(config.steps, callback=[*diagnostics, *callback, saver], progress_bar=progress_bar,
                                 log_interval=min(config.log_interval, config.steps))
         _drop_off_schedule(diagnostics, resumed_at)
         encoder.save(folder / "encoder.pt", overwrite=True)
         curves = diagnostic_curves(diagnostics)
+        wall = saver.elapsed()
         write_json_atomically(sidecar, {"steps": trainer.num_timesteps, "callbacks": _histories(diagnostics),
-                                        "curves": curves, "resumed_at": resumed_at})
+                                        "curves": curves, "resumed_at": resumed_at, "wall_time_s": wall})
         checkpoint.unlink(missing_ok=True)
         logger.close()
-        return PretrainResult(encoder, folder / "encoder.pt", curves, resumed_at)
+        return PretrainResult(encoder, folder / "encoder.pt", curves, resumed_at, wall)
 
 
 def finished_pretrain(out: str | os.PathLike) -> dict[str, dict[str, list]] | None:
@@ -628,8 +645,10 @@ def _copy_encoder(source: pathlib.Path, folder: pathlib.Path) -> pathlib.Path:
 
 
 def _encoder_stage(config: TrainConfig, folder: pathlib.Path, dataset: OfflineDataset, resume: bool,
-                   progress_bar: bool, verbose: int) -> tuple[pathlib.Path | None, dict[str, dict[str, list]]]:
-    """The encoder TD3BC trains on (pretrained first when asked, in ``folder/pretrain``) and the pretraining's curves.
+                   progress_bar: bool, verbose: int) -> tuple[pathlib.Path | None, dict[str, dict[str, list]],
+                                                          dict[str, Any]]:
+    """The encoder TD3BC trains on (pretrained first when asked, in ``folder/pretrain``), the pretraining's curves
+    and its ``wall_time_s`` / ``resumed_at`` (empty without pretraining).
 
     :param resume: the run goes on from where it stopped (else every stage starts over)
     """
@@ -640,13 +659,15 @@ def _encoder_stage(config: TrainConfig, folder: pathlib.Path, dataset: OfflineDa
         if curves is None:
             curves = run_pretrain(pretrain, stage, dataset=dataset, force=not resume, progress_bar=progress_bar,
                                   verbose=verbose).diagnostics
-        return _copy_encoder(stage / "encoder.pt", folder), curves
+        saved = _read_json(stage / "diagnostics.json") or {}
+        timing = {"wall_time_s": saved.get("wall_time_s"), "resumed_at": list(saved.get("resumed_at") or [])}
+        return _copy_encoder(stage / "encoder.pt", folder), curves, timing
     if config.encoder is not None:
         source = pathlib.Path(config.encoder)
         if not source.is_file():
             raise FileNotFoundError(f"encoder {source}: no such file")
-        return (folder / "encoder.pt" if resume else _copy_encoder(source, folder)), {}
-    return None, {}
+        return (folder / "encoder.pt" if resume else _copy_encoder(source, folder)), {}, {}
+    return None, {}, {}
 
 
 def _eval_record(evaluation: NormalizedScoreEvalCallback | None) -> dict[str, list]:
@@ -695,7 +716,7 @@ def run_train(config: TrainConfig, out: str | os.PathLike, *, dataset: OfflineDa
     # a run killed while pretraining, or between the stages, resumes too
     checkpoints = ("checkpoint.zip", "pretrain/checkpoint.pt", "pretrain/encoder.pt")
     with _run_folder(out, "model.zip", config, force, checkpoints) as (folder, resume):
-        encoder, curves = _encoder_stage(config, folder, dataset, resume, progress_bar, verbose)
+        encoder, curves, pretrain_timing = _encoder_stage(config, folder, dataset, resume, progress_bar, verbose)
         checkpoint = folder / "checkpoint.zip"
         resume = checkpoint.exists()
         old_rows = _read_csv(folder / "progress.csv") if resume else []
@@ -725,12 +746,16 @@ def run_train(config: TrainConfig, out: str | os.PathLike, *, dataset: OfflineDa
         model_path = folder / "model.zip"
         write_file_atomically(model_path, lambda tmp: _save_to(model, tmp))
         wall = saver.elapsed()
-        result = TrainResult(model, model_path, _eval_record(evaluation), curves, resumed_at, wall)
+        result = TrainResult(model, model_path, _eval_record(evaluation), curves, resumed_at, wall,
+                             pretrain_timing.get("wall_time_s"), pretrain_timing.get("resumed_at", []))
         write_json_atomically(folder / "result.json", dict(
             final_normalized_score=result.final_normalized_score, eval=result.evaluations, diagnostics=curves,
-            resumed_at=resumed_at, wall_time_s=wall, steps=model.num_timesteps))
+            resumed_at=resumed_at, wall_time_s=wall, steps=model.num_timesteps,
+            pretrain_wall_time_s=result.pretrain_wall_time_s, pretrain_resumed_at=result.pretrain_resumed_at))
         checkpoint.unlink(missing_ok=True)
         model.logger.close()
+        if evaluation is not None:
+            evaluation.eval_env.close()  # this run's env: its renderer goes now, not when the collector gets to it
         return result
 
 

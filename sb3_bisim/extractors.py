@@ -101,6 +101,16 @@ def read_encoder_file(path: str | os.PathLike, file_format: str = _ENCODER_FORMA
     return payload
 
 
+def _feature_stat(values: Any, features_dim: int, key: str) -> list[float] | None:
+    """An encoder file's ``config.feature_mean`` / ``feature_std``: None, or ``features_dim`` finite floats (std > 0)."""
+    if values is None:
+        return None
+    stat = [float(v) for v in values]
+    if len(stat) != features_dim or not all(np.isfinite(stat)) or (key == "feature_std" and min(stat) <= 0):
+        raise ValueError(f"{key}: expected {features_dim} finite values{' > 0' if key == 'feature_std' else ''}")
+    return stat
+
+
 class BisimEncoder(BaseFeaturesExtractor):
     """The state encoder phi of Zang et al. (NeurIPS 2023), pretrained with a bisimulation objective, as an SB3 extractor.
 
@@ -130,6 +140,10 @@ class BisimEncoder(BaseFeaturesExtractor):
     :param frozen: with ``pretrained``, freeze the weights (no gradients, always in eval mode). A fresh encoder
         (no ``pretrained``) is trainable whatever this flag says; call :meth:`freeze` to freeze it
     :param output_activation: apply ``activation_fn`` after the last Linear layer too (the authors' code does)
+    :param feature_mean: per-feature mean to subtract from the features (with ``feature_std``; None: the features
+        are the last layer's output as it is). Set by ``TD3BC(normalize_features=True)`` from the dataset; see
+        :meth:`set_feature_normalization`
+    :param feature_std: per-feature std (plus eps) to divide the centred features by
     """
 
     def __init__(
@@ -143,6 +157,8 @@ class BisimEncoder(BaseFeaturesExtractor):
         pretrained: str | os.PathLike | None = None,
         frozen: bool = True,
         output_activation: bool = True,
+        feature_mean: Sequence[float] | np.ndarray | None = None,
+        feature_std: Sequence[float] | np.ndarray | None = None,
     ):
         payload = None
         if pretrained is not None:
@@ -154,6 +170,9 @@ class BisimEncoder(BaseFeaturesExtractor):
                 features_dim, net_arch = int(config["features_dim"]), [int(h) for h in config["net_arch"]]
                 obs_mean, obs_std = config["obs_mean"], config["obs_std"]
                 output_activation = bool(config["output_activation"])
+                # files from before feature normalisation existed have neither key
+                feature_mean, feature_std = (_feature_stat(config.get(key), features_dim, key)
+                                             for key in ("feature_mean", "feature_std"))
             except (KeyError, TypeError, ValueError) as error:
                 raise ModelFileError(f"{os.fspath(pretrained)}: key 'config': malformed encoder config ({error!r})") from error
             if saved_shape != tuple(observation_space.shape):
@@ -183,7 +202,15 @@ class BisimEncoder(BaseFeaturesExtractor):
             obs_mean=None if obs_mean is None else np.asarray(obs_mean, dtype=np.float32).tolist(),
             obs_std=None if obs_std is None else np.asarray(obs_std, dtype=np.float32).tolist(),
             output_activation=bool(output_activation),
+            feature_mean=None,
+            feature_std=None,
         )
+        #: ``(z - feature_mean) / feature_std`` after the last layer, or None (see :meth:`set_feature_normalization`)
+        self.feature_normalizer: ObservationNormalizer | None = None
+        if (feature_mean is None) != (feature_std is None):
+            raise ValueError("BisimEncoder: feature_mean and feature_std go together: expected both or neither")
+        if feature_mean is not None:
+            self.set_feature_normalization(feature_mean, feature_std)
         #: free-form facts about how the weights were made (objective, expectile, steps, reward statistics...)
         self.metadata: dict[str, Any] = {}
         #: the pretraining's EMA target weights when known (a plain dict, not a submodule: never in ``state_dict``)
@@ -201,7 +228,7 @@ class BisimEncoder(BaseFeaturesExtractor):
             target = payload.get("target_state_dict")
             if target is not None:
                 # check the target's shapes now, so that a bad file fails here and not in a callback later
-                th.nn.Module.load_state_dict(self._copy_module(), target)
+                th.nn.Module.load_state_dict(self._copy_module(feature_normalization=False), target)
                 self.target_state_dict = {k: v.clone() for k, v in target.items()}
         except RuntimeError as error:
             raise ModelFileError(f"{self.pretrained_path}: key 'state_dict': weights do not fit the saved config: "
@@ -215,19 +242,82 @@ class BisimEncoder(BaseFeaturesExtractor):
         config = self.config
         return dict(features_dim=config["features_dim"], net_arch=list(config["net_arch"]),
                     activation_fn=self.activation_fn, obs_mean=config["obs_mean"],
-                    obs_std=config["obs_std"], output_activation=config["output_activation"])
+                    obs_std=config["obs_std"], output_activation=config["output_activation"],
+                    feature_mean=config["feature_mean"], feature_std=config["feature_std"])
 
-    def _copy_module(self) -> BisimEncoder:
-        """A new, trainable encoder with the same config and weights (and no ``target_state_dict``)."""
+    def _copy_module(self, feature_normalization: bool = True) -> BisimEncoder:
+        """A new, trainable encoder with the same config and weights (and no ``target_state_dict``); without the
+        feature normalisation when ``feature_normalization`` is False."""
+        kwargs = self.architecture_kwargs()
+        state = self.state_dict()
+        if not feature_normalization:
+            kwargs.update(feature_mean=None, feature_std=None)
+            state = {k: v for k, v in state.items() if not k.startswith("feature_normalizer.")}
         with th.random.fork_rng(devices=[]):  # the initial weights are overwritten: leave the caller's RNG alone
             space = spaces.Box(-np.inf, np.inf, shape=tuple(self.config["observation_shape"]), dtype=np.float32)
-            clone = type(self)(space, **self.architecture_kwargs())
-        clone.load_state_dict(self.state_dict())
+            clone = type(self)(space, **kwargs)
+        clone.load_state_dict(state)
         clone.metadata = dict(self.metadata)
         return clone.to(self.normalizer.mean.device)
 
-    def forward(self, observations: th.Tensor) -> th.Tensor:
+    def raw_features(self, observations: th.Tensor) -> th.Tensor:
+        """phi(s), the representation the pretraining learnt: the last layer's output, before any feature
+        normalisation (the bisimulation distances and the diagnostics are about these)."""
         return self.mlp(self.normalizer(observations.flatten(1).float()))
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        features = self.raw_features(observations)
+        return features if self.feature_normalizer is None else self.feature_normalizer(features)
+
+    def set_feature_normalization(self, mean: Sequence[float] | np.ndarray | None,
+                                  std: Sequence[float] | np.ndarray | None = None) -> BisimEncoder:
+        """Normalise the features the encoder outputs: ``(phi(s) - mean) / std`` per feature (None: no normalisation).
+
+        The statistics are buffers (saved in ``state_dict`` and, by :meth:`save`, in the file's config); the
+        weights are untouched. TD3+BC normalises raw states with the dataset's mean and std;
+        ``TD3BC(normalize_features=True)`` does the same to a frozen encoder's features (see
+        :meth:`feature_statistics`).
+
+        :param mean: per-feature mean, of length ``features_dim``, or None to remove the normalisation
+        :param std: per-feature std (> 0 everywhere: add an eps for features that never vary)
+        :return: this encoder
+        """
+        if mean is None:
+            self.feature_normalizer = None
+            self.config.update(feature_mean=None, feature_std=None)
+            return self
+        if std is None:
+            raise ValueError("BisimEncoder.set_feature_normalization: expected a std with the mean")
+        device = self.normalizer.mean.device
+        try:
+            normalizer = ObservationNormalizer(self.features_dim, mean, std)
+        except ValueError as error:
+            raise ValueError(f"BisimEncoder feature normalisation: {str(error).replace('observation ', '')}") from None
+        self.feature_normalizer = normalizer.to(device)
+        self.config.update(feature_mean=normalizer.mean.tolist(), feature_std=normalizer.std.tolist())
+        return self
+
+    def feature_statistics(self, observations: np.ndarray | th.Tensor, eps: float = 1e-3,
+                           batch_size: int = 65_536) -> tuple[np.ndarray, np.ndarray]:
+        """The per-feature mean and std (plus ``eps``) of :meth:`raw_features` over ``observations`` (a dataset's
+        states), in float64 and returned as float32, for :meth:`set_feature_normalization`."""
+        if eps <= 0:
+            raise ValueError(f"BisimEncoder.feature_statistics: expected eps > 0, got {eps}")
+        device = self.normalizer.mean.device
+        total = th.zeros(self.features_dim, dtype=th.float64, device=device)
+        squares = th.zeros_like(total)
+        n = len(observations)
+        if n == 0:
+            raise ValueError("BisimEncoder.feature_statistics: expected at least one observation, got none")
+        with th.no_grad():
+            for start in range(0, n, batch_size):
+                chunk = th.as_tensor(observations[start:start + batch_size], dtype=th.float32, device=device)
+                features = self.raw_features(chunk).double()
+                total += features.sum(0)
+                squares += features.square().sum(0)
+        mean = total / n
+        std = (squares / n - mean.square()).clamp_min(0.0).sqrt() + eps
+        return mean.float().cpu().numpy(), std.float().cpu().numpy()
 
     def freeze(self) -> BisimEncoder:
         """Stop all learning: the weights take no gradients, and the module stays in eval mode whatever ``train()`` says.
@@ -260,8 +350,9 @@ class BisimEncoder(BaseFeaturesExtractor):
         return super().train(mode and not self.frozen)
 
     def make_target(self) -> BisimEncoder:
-        """A frozen copy holding the pretraining's EMA target weights, or this encoder's own weights when unknown."""
-        target = self._copy_module()
+        """A frozen copy holding the pretraining's EMA target weights, or this encoder's own weights when unknown;
+        without feature normalisation (the target is the pretraining's, on raw features)."""
+        target = self._copy_module(feature_normalization=False)
         if self.target_state_dict is not None:
             target.load_state_dict(self.target_state_dict)
         return target.freeze()

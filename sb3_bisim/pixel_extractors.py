@@ -133,6 +133,7 @@ class PixelBisimEncoder(BisimEncoder):
                                            n_layers=int(n_layers))
         self.metadata: dict[str, Any] = {}
         self.target_state_dict: dict[str, th.Tensor] | None = None
+        self.feature_normalizer = None  # never: the trunk's LayerNorm normalises the features
         self.pretrained_path = None if pretrained is None else os.fspath(pretrained)
         self.frozen = False
         self._frozen_weights: list[tuple[str, str]] = []
@@ -144,7 +145,7 @@ class PixelBisimEncoder(BisimEncoder):
         return dict(features_dim=self.config["features_dim"], n_filters=self.config["n_filters"],
                     n_layers=self.config["n_layers"], detach_convnet=self.detach_convnet)
 
-    def _copy_module(self) -> PixelBisimEncoder:
+    def _copy_module(self, feature_normalization: bool = True) -> PixelBisimEncoder:
         with th.random.fork_rng(devices=[]):  # the initial weights are overwritten: leave the caller's RNG alone
             space = spaces.Box(0, 255, shape=tuple(self.config["observation_shape"]), dtype=np.uint8)
             clone = type(self)(space, **self.architecture_kwargs())
@@ -156,9 +157,19 @@ class PixelBisimEncoder(BisimEncoder):
         """The flattened convolution output ``(B, repr_dim)`` of uint8 (or 0-255 float) frame stacks."""
         return self.convnet(observations.float() / 255.0 - 0.5)
 
-    def forward(self, observations: th.Tensor) -> th.Tensor:
+    def raw_features(self, observations: th.Tensor) -> th.Tensor:
         hidden = self.conv_features(observations)
         return self.head(hidden.detach() if self.detach_convnet else hidden)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.raw_features(observations)
+
+    def set_feature_normalization(self, mean: Any, std: Any = None) -> PixelBisimEncoder:
+        """Not for image encoders: the trunk's ``LayerNorm`` already normalises the features (None is accepted)."""
+        if mean is not None:
+            raise ValueError("PixelBisimEncoder: feature normalisation is for state encoders; the trunk's LayerNorm "
+                             "normalises the image features")
+        return self
 
     def save(self, path: str | os.PathLike, overwrite: bool = False, target_encoder: nn.Module | None = None,
              metadata: dict[str, Any] | None = None) -> None:

@@ -91,8 +91,17 @@ REPRESENTATION_BASELINES: MappingProxyType = _table(
             dict(_MICO, expectile=0.7, latent_dynamics=True)),
 )
 
+#: not the paper's: the main MICo and SimSR variants with TD3BC on the frozen features normalised with their dataset
+#: mean and std (``TD3BC(normalize_features=True)``), as TD3+BC normalises raw states; the same pretraining as the
+#: variant without ``_norm``. MICo's raw features are a large common offset with little spread (README, findings)
+FEATURE_NORMALIZED: MappingProxyType = _table(*(
+    Variant(f"{name}_norm", f"{VARIANTS[name].description}; TD3BC on the features normalised with their dataset mean "
+            "and std", dict(VARIANTS[name].pretrain), {**VARIANTS[name].td3bc, "normalize_features": True})
+    for name in ("mico", "mico_ebs", "simsr_rs_ebs")))
+
 #: every variant by name
-ALL_VARIANTS: MappingProxyType = MappingProxyType({**VARIANTS, **ABLATIONS, **REPRESENTATION_BASELINES})
+ALL_VARIANTS: MappingProxyType = MappingProxyType({**VARIANTS, **ABLATIONS, **REPRESENTATION_BASELINES,
+                                                   **FEATURE_NORMALIZED})
 
 
 def get_variant(name: str) -> Variant:

@@ -183,6 +183,7 @@ def _bad_inputs(data_file: Path, model_run: Path, tmp: Path) -> list[tuple[list[
         (["train", data, "--env", "NoSuchEnv-v0", "--out", str(tmp / "f")], "NoSuchEnv-v0"),
         (["train", data, "--env", "HalfCheetah-v5", "--out", str(tmp / "g")], "Hopper-v5"),
         (["train", data, "--encoder", "x.pt", "--pretrain-objective", "simsr"], "not allowed"),
+        (["train", data, "--normalize-features", "--out", str(tmp / "j")], "--normalize-features"),
         (["evaluate", str(tmp / "missing.zip"), "--env", "Hopper-v5"], "missing.zip"),
         (["evaluate", str(garbage), "--env", "Hopper-v5"], "garbage.zip"),
         (["evaluate", str(model_run / "model.zip"), "--env", "HalfCheetah-v5"], "HalfCheetah-v5"),
@@ -197,7 +198,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(data_file, model_run
         assert code == 2, args
         assert len(err.splitlines()) == 1 and "Traceback" not in err, (args, err)
         assert named in err, (args, err)
-    assert not any((tmp_path / name).exists() for name in "abcdefghi")  # refused before a run folder was made
+    assert not any((tmp_path / name).exists() for name in "abcdefghij")  # refused before a run folder was made
 
 
 def test_evaluate_needs_an_env_when_no_run_json_names_one(model_run, tmp_path, capsys):

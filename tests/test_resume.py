@@ -123,6 +123,22 @@ def test_pretrain_killed_at_a_checkpoint_resumes_bit_identically(data_file: Path
     assert resumed["resumed_at"] and straight["curves"] == resumed["curves"]
 
 
+def test_train_on_normalised_features_killed_at_a_checkpoint_resumes_bit_identically(data_file: Path,
+                                                                                     tmp_path: Path) -> None:
+    args = ["train", str(data_file), "--env", "Hopper-v5", "--pretrain-objective", "mico", "--pretrain-steps", "50",
+            "--pretrain-terminal-mask", "--normalize-features", "--steps", "1200", "--checkpoint-freq", "200",
+            "--eval-freq", "200", "--eval-episodes", "1", "--batch-size", "32", "--log-interval", "100",
+            "--pretrain-batch-size", "32"]
+    _run(_cli(*args, "--out", str(tmp_path / "straight")))
+    interrupted = tmp_path / "interrupted"
+    _kill_when(_cli(*args, "--out", str(interrupted)), interrupted / "checkpoint.zip")
+    _run(_cli(*args, "--out", str(interrupted)))
+    straight = _model_tensors(tmp_path / "straight" / "model.zip")
+    assert any(k.endswith("feature_normalizer.mean") for k in straight)  # the statistics are in the policy
+    _assert_same_tensors(straight, _model_tensors(interrupted / "model.zip"))
+    assert json.loads((interrupted / "result.json").read_text())["resumed_at"]
+
+
 def test_train_with_pretraining_killed_while_pretraining_resumes_bit_identically(data_file: Path, tmp_path: Path) -> None:
     args = ["train", str(data_file), "--env", "Hopper-v5", "--pretrain-objective", "simsr", "--pretrain-steps", "800",
             "--steps", "300", "--checkpoint-freq", "150", "--eval-freq", "150", "--eval-episodes", "1",
@@ -130,10 +146,16 @@ def test_train_with_pretraining_killed_while_pretraining_resumes_bit_identically
     _run(_cli(*args, "--out", str(tmp_path / "straight")))
     interrupted = tmp_path / "interrupted"
     _kill_when(_cli(*args, "--out", str(interrupted)), interrupted / "pretrain" / "checkpoint.pt")
+    before_kill = json.loads((interrupted / "pretrain" / "diagnostics.json").read_text())["wall_time_s"]
     _run(_cli(*args, "--out", str(interrupted)))
     _assert_same_tensors(_model_tensors(tmp_path / "straight" / "model.zip"), _model_tensors(interrupted / "model.zip"))
     assert (interrupted / "encoder.pt").is_file()
-    assert json.loads((interrupted / "pretrain" / "diagnostics.json").read_text())["resumed_at"]
+    pretrain = json.loads((interrupted / "pretrain" / "diagnostics.json").read_text())
+    assert pretrain["resumed_at"]
+    # the pretraining's seconds count the killed attempt too, and reach the run's result
+    result = json.loads((interrupted / "result.json").read_text())
+    assert 0 < before_kill < pretrain["wall_time_s"] == result["pretrain_wall_time_s"]
+    assert result["pretrain_resumed_at"] == pretrain["resumed_at"]
 
 
 def test_a_run_folder_with_other_settings_is_refused_until_forced(data_file: Path, tmp_path: Path) -> None:

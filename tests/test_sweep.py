@@ -62,8 +62,12 @@ def test_tiny_sweep_writes_one_file_per_cell(tiny_sweep: tuple[pathlib.Path, dic
             assert record["effective_dim"]["steps"] == [0, 25, 50]
             assert len(record["residual_mean"]["values"]) == 3
             assert record["pretrain_settings"]["expectile"] == 0.6
+            # the cell's seconds are its two stages' (which count their interrupted attempts too)
+            assert 0 < record["pretrain_wall_time_s"] < record["wall_time_s"]
+            assert record["wall_time_s"] == pytest.approx(record["pretrain_wall_time_s"] + record["td3bc_wall_time_s"])
         else:
             assert "effective_dim" not in record
+            assert record["wall_time_s"] == pytest.approx(record["td3bc_wall_time_s"])
     assert not list((root / "results").rglob("*.tmp"))  # atomic writes leave no temporary files
 
 

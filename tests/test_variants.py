@@ -7,7 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from sb3_bisim.variants import ABLATIONS, ALL_VARIANTS, REPRESENTATION_BASELINES, VARIANTS, get_variant
+from sb3_bisim.variants import (
+    ABLATIONS,
+    ALL_VARIANTS,
+    FEATURE_NORMALIZED,
+    REPRESENTATION_BASELINES,
+    VARIANTS,
+    get_variant,
+)
 
 CONFIGS = Path(__file__).resolve().parent.parent / "sb3_bisim" / "zoo_configs"
 
@@ -28,6 +35,11 @@ def test_the_table_holds_the_papers_settings() -> None:
     assert VARIANTS["simsr"].pretrain["reward_scaling"] is None and VARIANTS["simsr"].pretrain["reward_scale"] == 1.0
     assert VARIANTS["simsr_rs_ebs_paper"].td3bc == {"reward_scaling": "minmax"} and not VARIANTS["simsr_rs_ebs"].td3bc
     assert {f"simsr_rs_tau{t}" for t in ("0.5", "0.55", "0.6", "0.65", "0.7")} <= set(ABLATIONS)
-    assert set(ALL_VARIANTS) == set(VARIANTS) | set(ABLATIONS) | set(REPRESENTATION_BASELINES)
+    assert set(ALL_VARIANTS) == set(VARIANTS) | set(ABLATIONS) | set(REPRESENTATION_BASELINES) | set(FEATURE_NORMALIZED)
+    # a _norm variant is its base variant's pretraining with TD3BC on the normalised features
+    assert set(FEATURE_NORMALIZED) == {"mico_norm", "mico_ebs_norm", "simsr_rs_ebs_norm"}
+    for name, variant in FEATURE_NORMALIZED.items():
+        base = VARIANTS[name.removesuffix("_norm")]
+        assert variant.pretrain == base.pretrain and variant.td3bc == {**base.td3bc, "normalize_features": True}
     with pytest.raises(ValueError, match="variant"):
         get_variant("dbc")

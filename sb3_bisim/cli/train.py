@@ -41,6 +41,14 @@ def _config(args: argparse.Namespace) -> TrainConfig:
     algo = args.algo
     if algo == "auto":  # DrQ+BC on images, TD3BC on states
         algo = "drqbc" if is_image_source(args.dataset) else "td3bc"
+    if args.normalize_features:
+        if args.encoder is None and pretrain is None:
+            raise UsageError("--normalize-features: expected --encoder or --pretrain-objective (it normalises a "
+                             "frozen encoder's features; raw states are always normalised)")
+        if algo != "td3bc":
+            raise UsageError(f"--normalize-features: expected a state dataset (TD3BC), got algo {algo} (DrQ+BC's trunk "
+                             "normalises image features itself)")
+        td3bc["normalize_features"] = True
     return TrainConfig(args.dataset, env_id=args.env, steps=positive("--steps", args.steps), algo=algo,
                        frame_stack=positive("--frame-stack", args.frame_stack),
                        encoder=None if args.encoder is None else str(args.encoder), pretrain=pretrain, td3bc=td3bc,
@@ -91,6 +99,9 @@ def add(sub: Any) -> None:
     p.add_argument("--reward-scaling", choices=("minmax", "standardize", "none"), default="none",
                    help="rewards TD3+BC learns from: none (raw, default), or minmax / standardize (the paper's pipeline "
                         "trains on the objective's normalised rewards)")
+    p.add_argument("--normalize-features", action="store_true",
+                   help="with --encoder or --pretrain-objective: TD3+BC on the frozen features normalised with their "
+                        "mean and std over the dataset (as raw states are); off by default, as in the paper")
     p.add_argument("--eval-freq", type=int, default=5000,
                    help="evaluate every this many steps (default 5000; 0: only at the end, -1: never)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default 10)")

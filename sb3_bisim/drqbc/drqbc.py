@@ -96,6 +96,9 @@ class DrQBC(TD3BC):
                  replay_buffer_kwargs: dict[str, Any] | None = None, _init_setup_model: bool = True, **kwargs: Any):
         if augmentation not in AUGMENTATIONS:
             raise ValueError(f"DrQBC: augmentation: expected one of {AUGMENTATIONS}, got {augmentation!r}")
+        if kwargs.get("normalize_features"):
+            raise ValueError("DrQBC: normalize_features: expected False: it is for a state BisimEncoder (DrQ+BC's "
+                             "trunk normalises the image features itself, with its LayerNorm)")
         if frozen_features not in FROZEN_FEATURES:
             raise ValueError(f"DrQBC: frozen_features: expected one of {FROZEN_FEATURES}, got {frozen_features!r}")
         self.augmentation, self.augmentation_pad = augmentation, int(augmentation_pad)
