@@ -32,6 +32,7 @@ it resumes cell by cell, and inside a cell from its last checkpoint), ``full`` (
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import hashlib
 import json
@@ -41,6 +42,7 @@ import pathlib
 import platform
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -645,7 +647,7 @@ def _run_local(cells: list[Cell], workers: int, d3rlpy_python: str | None, nicen
     # a niced sweep runs its cells in worker processes, one worker too: see _worker_init
     context = multiprocessing.get_context("spawn")  # no forked torch state in the workers
     with ProcessPoolExecutor(max_workers=max(workers, 1), mp_context=context, initializer=_worker_init,
-                             initargs=(niceness,)) as pool:
+                             initargs=(niceness, os.getpid())) as pool:
         futures = [pool.submit(run_cell, cell, d3rlpy_python, True, rerun) for cell in cells]
         for future in as_completed(futures):
             report(future.result())
@@ -675,7 +677,26 @@ def lower_priority(niceness: int) -> None:
         pass
 
 
-def _worker_init(niceness: int) -> None:
+def die_with_parent(parent_pid: int) -> None:
+    """Linux: have this process sent SIGTERM when the process that started it dies.
+
+    A worker of a niced sweep runs in a session of its own (:func:`lower_priority`), so the sweep's Ctrl-C (sent to
+    the terminal's foreground group) or a kill of the sweep did not reach it: it ran its cell on, orphaned. With
+    this it stops as the sweep does (the cell resumes from its checkpoint at the next sweep).
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the parent died before the call
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _worker_init(niceness: int, parent_pid: int) -> None:
+    die_with_parent(parent_pid)
     lower_priority(niceness)
     _single_thread()
 

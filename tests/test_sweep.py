@@ -124,6 +124,45 @@ def test_nice_applies_to_a_one_worker_sweep_too(tiny_sweep: tuple[pathlib.Path, 
     assert record["niceness"] == min(os.nice(0) + 3, 19)  # the cell ran niced (in a worker process)
 
 
+def test_a_niced_sweeps_worker_stops_when_the_sweep_is_killed(tiny_sweep: tuple[pathlib.Path, dict],
+                                                               tmp_path: pathlib.Path) -> None:
+    # the worker runs in a session of its own, which the sweep's Ctrl-C or kill does not reach: it ran on, orphaned
+    import signal
+    import time
+
+    root, _ = tiny_sweep
+    code = ("import dataclasses, sys; sys.path.insert(0, sys.argv[1]); import sweep; "
+            "p = dataclasses.replace(sweep.PROTOCOLS['tiny'], dataset_size=2000, td3bc_steps=1_000_000, eval_freq=-1); "
+            "sweep.sweep(p, variants=['td3bc'], seeds=[0], out_root=sys.argv[2], niceness=3, verbose=0)")
+    env = {**os.environ, "SB3_BISIM_DATA": str(root / "datasets"), "OMP_NUM_THREADS": "1"}
+    parent = subprocess.Popen([sys.executable, "-c", code, str(BENCHMARKS), str(tmp_path)], env=env,
+                              stderr=subprocess.PIPE)
+    claim = sweep.result_path(tmp_path, "tiny", "hopper-random-v5", "td3bc", 0).with_suffix(".claim")
+    deadline = time.monotonic() + 120
+    while not claim.exists():
+        assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read()[-2000:] if parent.stderr else ""
+        time.sleep(0.05)
+    time.sleep(0.5)  # the claim is written whole
+    worker = json.loads(claim.read_text())["pid"]
+    assert worker != parent.pid and sweep._pid_alive(worker)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+
+    def running(pid: int) -> bool:  # a zombie (dead, not yet reaped by whoever adopted it) is not running
+        try:
+            return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (OSError, IndexError):
+            return False
+
+    deadline = time.monotonic() + 30
+    while running(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = running(worker)
+    if alive:
+        os.kill(worker, signal.SIGKILL)
+    assert not alive, "the worker ran on after its sweep was killed"
+
+
 def test_lower_priority_nices_the_process_and_its_own_session_group() -> None:
     code = ("import os, sys; sys.path.insert(0, sys.argv[1]); import sweep; before = os.getsid(0); "
             "sweep.lower_priority(4); group = open('/proc/self/autogroup').read() "
