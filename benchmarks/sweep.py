@@ -26,7 +26,7 @@ it resumes cell by cell, and inside a cell from its last checkpoint), ``full`` (
 (tests). Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
     python benchmarks/sweep.py [--protocol mini|full|tiny] [--tiny] [--datasets a,b] [--variants a,b] [--seeds 0,1]
-                               [--workers N] [--backend local|ray] [--ray-address auto] [--dry-run]
+                               [--workers N] [--backend local|ray] [--ray-address auto] [--dry-run] [--reuse-only]
 """
 
 from __future__ import annotations
@@ -744,11 +744,27 @@ def _reuse_same_cells(cells: Sequence[Cell], dry_run: bool,
     return same
 
 
+def _prepare_datasets(protocol: Protocol, datasets: Sequence[str], skip: str | None,
+                      say: Callable[..., None]) -> tuple[dict[str, str], dict[str, str]]:
+    """The dataset file of each dataset (generated when missing; not looked at when ``skip`` says why), and the
+    datasets skipped with the reason."""
+    paths: dict[str, str] = {}
+    skipped: dict[str, str] = {}
+    for dataset_id in datasets:
+        path, message = (dataset_id, skip) if skip else prepare_dataset(dataset_id, protocol.size_of(dataset_id))
+        say(f"dataset {dataset_id}: {message}")
+        if path is None:
+            skipped[dataset_id] = message
+        else:
+            paths[dataset_id] = path
+    return paths, skipped
+
+
 def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: Sequence[str] | None = None,
           seeds: Sequence[int] | None = None, out_root: str | os.PathLike = RESULTS, workers: int = 1,
           backend: str = "local", ray_address: str | None = None, d3rlpy_python: str | None = None,
           dataset_size: int | None = None, force: bool = False, dry_run: bool = False, niceness: int = 0,
-          verbose: int = 1) -> dict[str, Any]:
+          verbose: int = 1, reuse_only: bool = False) -> dict[str, Any]:
     """Run every unfinished cell of a protocol.
 
     :param protocol: the sizes
@@ -765,6 +781,9 @@ def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: S
     :param dry_run: list the cells without running them
     :param niceness: ``os.nice`` increment of local worker processes
     :param verbose: 1 prints the plan and each finished cell
+    :param reuse_only: copy the cells another protocol ran with the same settings and run nothing (no dataset is
+        generated): e.g. ``representations``' td3bc and simsr_rs_ebs cells from paper12's, while a sweep of the
+        protocol's own variants runs beside it
     :return: ``{"ran": [...summaries], "skipped_finished": [...], "skipped_datasets": {...}, "skipped_variants": {...}}``
     """
     say = print if verbose else (lambda *a, **k: None)
@@ -785,16 +804,8 @@ def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: S
     if not python.exists():
         skipped_variants = {v: f"{python} missing: run benchmarks/setup_d3rlpy.sh"
                             for v in (chosen or protocol.all_variants()) if VARIANTS[v].backend == "d3rlpy"}
-    skipped_datasets: dict[str, str] = {}
-    paths: dict[str, str] = {}
-    for dataset_id in datasets:
-        path, message = prepare_dataset(dataset_id, protocol.size_of(dataset_id)) if not dry_run else (dataset_id,
-                                                                                                        "dry run")
-        say(f"dataset {dataset_id}: {message}")
-        if path is None:
-            skipped_datasets[dataset_id] = message
-        else:
-            paths[dataset_id] = path
+    paths, skipped_datasets = _prepare_datasets(protocol, datasets, "dry run" if dry_run else
+                                                "reuse only" if reuse_only else None, say)
     for variant, why in skipped_variants.items():
         say(f"variant {variant}: skipped ({why})")
     cells = [c for c in plan(protocol, datasets, chosen, seeds, paths, out_root) if c.variant not in skipped_variants]
@@ -817,7 +828,9 @@ def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: S
         else:
             say(f"[{len(ran)}/{len(todo)}] {summary['cell']}: FAILED\n{summary['traceback']}", flush=True)
 
-    if dry_run:
+    if reuse_only:
+        say(f"reuse only: {len(todo)} cell(s) not run")
+    elif dry_run:
         for cell in todo:
             say(f"  would run {cell.dataset}/{cell.variant}/seed{cell.seed} -> {cell.path}")
         hours, basis = estimate_cost(todo, out_root)
@@ -851,11 +864,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nice", type=int, default=0, help="niceness increment of local worker processes")
     parser.add_argument("--force", action="store_true", help="rerun finished cells")
     parser.add_argument("--dry-run", action="store_true", help="list the cells, run nothing")
+    parser.add_argument("--reuse-only", action="store_true",
+                        help="copy the cells other protocols ran with the same settings, run nothing")
     args = parser.parse_args(argv)
     protocol = PROTOCOLS["tiny" if args.tiny else args.protocol]
     seeds = [int(s) for s in _csv(args.seeds)] if args.seeds else None
     outcome = sweep(protocol, _csv(args.datasets), _csv(args.variants), seeds, args.out, args.workers, args.backend,
-                    args.ray_address, args.d3rlpy_python, args.dataset_size, args.force, args.dry_run, args.nice)
+                    args.ray_address, args.d3rlpy_python, args.dataset_size, args.force, args.dry_run, args.nice,
+                    reuse_only=args.reuse_only)
     failed = [s for s in outcome["ran"] if s["status"] == "failed"]
     skipped = [s for s in outcome["ran"] if s["status"] == "skipped"]
     print(f"done: {len(outcome['ran']) - len(failed) - len(skipped)} ran, {len(failed)} failed, "

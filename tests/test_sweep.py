@@ -101,8 +101,10 @@ def test_a_cell_another_protocol_ran_with_the_same_settings_is_copied_not_rerun(
         monkeypatch.setitem(sweep.PROTOCOLS, protocol.name, protocol)
     assert sweep.sweep(longer, variants=VARIANTS, seeds=[0, 1], out_root=root / "results", dry_run=True,
                        verbose=0)["reused"] == {}
-    outcome = sweep.sweep(twin, variants=VARIANTS, seeds=[0, 1], out_root=root / "results", verbose=0)
+    # reuse only: the 4 cells with a twin are copied, the 2 of seed 2 (none anywhere) are not run
+    outcome = sweep.sweep(twin, variants=VARIANTS, out_root=root / "results", verbose=0, reuse_only=True)
     assert outcome["ran"] == [] and len(outcome["reused"]) == 4
+    assert not sweep.result_path(root / "results", "tiny-twin", "hopper-random-v5", "td3bc", 2).exists()
     for variant in VARIANTS:
         for seed in (0, 1):
             source = sweep.result_path(root / "results", "tiny", "hopper-random-v5", variant, seed)
