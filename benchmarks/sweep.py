@@ -621,8 +621,9 @@ def estimate_cost(cells: Sequence[Cell], out_root: str | os.PathLike) -> tuple[f
     overall = float(sum(sum(v) for v in by_variant.values()) / sum(len(v) for v in by_variant.values()))
     total = 0.0
     for cell in cells:
-        per_step = by_variant.get(cell.variant)
-        if per_step is None:  # an ablation of SimSR costs what SimSR costs
+        # a _norm variant costs what its variant costs, an ablation of SimSR what SimSR costs
+        per_step = by_variant.get(cell.variant) or by_variant.get(cell.variant.removesuffix("_norm"))
+        if per_step is None:
             per_step = by_variant.get("simsr_rs") if cell.variant.startswith("simsr") else None
         rate = sum(per_step) / len(per_step) if per_step else overall
         pretrains = VARIANTS[cell.variant].pretrain is not None

@@ -412,3 +412,25 @@ def test_a_cell_claimed_or_finished_by_another_process_is_skipped(tiny_sweep: tu
     mtime = cell.path.stat().st_mtime_ns
     assert sweep.run_cell(cell)["status"] == "skipped" and cell.path.stat().st_mtime_ns == mtime
     assert sweep.run_cell(cell, rerun=True)["status"] == "done" and cell.path.stat().st_mtime_ns != mtime
+
+
+def test_cost_estimate_scales_each_variants_seconds_per_step(tmp_path: pathlib.Path) -> None:
+    def record(variant: str, wall: float, pretrain: bool, **extra) -> dict:
+        return {"variant": variant, "final_normalized_score": 1.0, "wall_time_s": wall, "td3bc_wall_time_s": 1.0,
+                "pretrain_settings": {"objective": "mico"} if pretrain else None,
+                "settings": {"protocol": {"td3bc_steps": 400, "pretrain_steps": 100}}, **extra}
+
+    records = {"mico/seed0": record("mico", 1000.0, True),  # 2 s per step (500 steps)
+               "td3bc/seed0": record("td3bc", 400.0, False),  # 1 s per step
+               "mico/seed1": record("mico", 50.0, True, resumed_at=[200]),  # resumed: left out
+               "mico/seed2": record("mico", 5.0, True, td3bc_wall_time_s=30.0)}  # counted one attempt only: left out
+    for name, payload in records.items():
+        path = tmp_path / "other" / "hopper-medium-v5" / f"{name}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(payload))
+    protocol = dataclasses.replace(TINY, pretrain_steps=10, td3bc_steps=40)
+    cells = [sweep.Cell(protocol, "hopper-medium-v5", v, 0, "x.hdf5", str(tmp_path)) for v in ("mico_norm", "td3bc")]
+    hours, basis = sweep.estimate_cost(cells, tmp_path)
+    # mico_norm at mico's 2 s per step over 50 steps, td3bc at 1 s per step over 40
+    assert hours * 3600 == pytest.approx(2.0 * 50 + 1.0 * 40)
+    assert "from 2 finished cells" in basis
