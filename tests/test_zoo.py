@@ -16,7 +16,7 @@ from sb3_bisim import TD3BC, zoo
 from sb3_bisim.bisim.pretrain import pretrain_encoder
 from sb3_bisim.data import save_dataset
 from sb3_bisim.extractors import BisimEncoder
-from sb3_bisim.variants import VARIANTS as VARIANT_TABLE
+from sb3_bisim.variants import get_variant
 
 yaml = pytest.importorskip("yaml")
 
@@ -31,6 +31,7 @@ VARIANTS = {
     "td3bc_simsr_rs_ebs.yml": ("simsr", 0.6, "minmax", 0.01),
     "td3bc_mico.yml": ("mico", 0.5, None, 1.0),
     "td3bc_mico_ebs.yml": ("mico", 0.7, None, 1.0),
+    "td3bc_mico_ebs_norm.yml": ("mico", 0.7, None, 1.0),  # TD3BC on the normalised features (not the paper's)
 }
 
 
@@ -65,8 +66,9 @@ def test_zoo_configs_are_the_paper_variants_for_each_env():
 def test_zoo_configs_agree_with_the_variant_table():
     # the YAML is the user-facing form of sb3_bisim.variants (the sweep's and the demo's table)
     for name in VARIANTS:
-        variant = VARIANT_TABLE[Path(name).stem.removeprefix("td3bc_") or "td3bc"]
+        variant = get_variant(Path(name).stem.removeprefix("td3bc_") or "td3bc")
         for env_id, params in yaml.safe_load((CONFIGS / name).read_text()).items():
+            assert params.get("normalize_features", False) == variant.td3bc.get("normalize_features", False), name
             if variant.pretrain is None:
                 assert "pretrain" not in params, (name, env_id)
                 continue
