@@ -719,13 +719,15 @@ def compute_statistics(records: list[dict[str, Any]], reps: int = REPS, seed: in
 
 
 def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_dir: str | os.PathLike | None = None,
-                 reps: int = REPS) -> dict[str, Any]:
+                 reps: int = REPS, plots: bool = True) -> dict[str, Any]:
     """Write ``report.md`` and the PNGs of a protocol's finished cells.
 
     :param protocol: the protocol's name
     :param results_root: the sweep's results root
     :param out_dir: where to write (default ``benchmarks/results/<protocol>``)
     :param reps: bootstrap replicates of the intervals
+    :param plots: draw the PNGs too; without, only ``report.md`` is written and the PNGs already there are left as
+        they are (a running sweep's frequent commits then add kilobytes, not a new set of images each time)
     :return: ``{"report": path, "plots": [paths], "records": n}``
     :raises ReportError: a cell file that is not a record, or rliable missing (when there are cells)
     """
@@ -733,15 +735,15 @@ def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_d
     records = load_results(results_root, protocol)
     statistics = compute_statistics(records, reps) if records else None
     out.mkdir(parents=True, exist_ok=True)
-    plots = []
-    if statistics is not None:
-        plots += plot_learning_curves(records, out) + plot_diagnostics(records, out)
-        plots.append(plot_profiles(statistics["taus"], statistics["profiles"], statistics["bands"], out))
+    drawn: list[pathlib.Path] = []
+    if statistics is not None and plots:
+        drawn += plot_learning_curves(records, out) + plot_diagnostics(records, out)
+        drawn.append(plot_profiles(statistics["taus"], statistics["profiles"], statistics["bands"], out))
         if statistics["improvement"]:
-            plots.append(plot_improvement(statistics["improvement"], out))
+            drawn.append(plot_improvement(statistics["improvement"], out))
     text = markdown(records, protocol, statistics)
     report = write_file_atomically(out / "report.md", lambda tmp: tmp.write_text(text))
-    return {"report": report, "plots": plots, "records": len(records)}
+    return {"report": report, "plots": drawn, "records": len(records)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -750,9 +752,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", default=str(RESULTS), help="the sweep's results root")
     parser.add_argument("--out", default=None, help="output folder (default benchmarks/results/<protocol>)")
     parser.add_argument("--reps", type=int, default=REPS, help=f"bootstrap replicates (default {REPS})")
+    parser.add_argument("--no-plots", action="store_true",
+                        help="write report.md only, leaving the PNGs as they are (for a running sweep's commits)")
     args = parser.parse_args(argv)
     try:
-        written = write_report(args.protocol, args.results, args.out, args.reps)
+        written = write_report(args.protocol, args.results, args.out, args.reps, plots=not args.no_plots)
     except ReportError as error:
         print(f"report.py: error: {error}", file=sys.stderr)
         return 2

@@ -88,6 +88,12 @@ def test_partial_sweep_says_how_many_cells_of_how_many_are_in(partial_sweep, tmp
     assert {"profiles.png", "improvement.png", "curves_a-medium-v5.png", "diagnostics_b-medium-v5.png"} <= plots
     for name in plots:
         assert (tmp_path / "out" / name).read_bytes()[:8] == PNG
+    # without plots: the markdown anew, the PNGs untouched
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "out").glob("*.png")}
+    (tmp_path / "out" / "report.md").unlink()
+    again = report.write_report("p", root, tmp_path / "out", reps=REPS, plots=False)
+    assert again["plots"] == [] and again["report"].read_text() == text
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "out").glob("*.png")} == before
     assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # atomic writes left no temp
 
 
