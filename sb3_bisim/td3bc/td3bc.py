@@ -342,7 +342,7 @@ class TD3BC(TD3):
     def _check_feature_normalization(self) -> None:
         """``normalize_features`` needs a pretrained, frozen ``BisimEncoder`` (or one to pretrain)."""
         encoder = self.actor.features_extractor
-        if self.pretrain is None and not (self._pretrained and isinstance(encoder, BisimEncoder)):
+        if not isinstance(encoder, BisimEncoder) or (self.pretrain is None and not self._pretrained):
             raise ValueError(f"{type(self).__name__}: normalize_features=True normalises the features of a frozen "
                              "pretrained BisimEncoder: pass pretrain=dict(...) or policy_kwargs=dict("
                              "features_extractor_class=BisimEncoder, features_extractor_kwargs=dict(pretrained=path)); "
