@@ -165,6 +165,19 @@ def test_checkpoint_from_other_settings_is_refused(hopper_data, tmp_path):
         pretrain_encoder(hopper_data, steps=10, checkpoint_path=bad, **SMALL)
 
 
+def test_checkpoint_settings_hold_no_feature_normalisation_keys(hopper_data, tmp_path):
+    # the encoder's config grew feature_mean / feature_std (set by TD3BC after pretraining): a checkpoint's settings
+    # leave them out, so that checkpoints written before them (this layout) resume
+    path = tmp_path / "pretrain.ckpt"
+    trainer = BisimPretrainer(hopper_data, **SMALL)
+    trainer.learn(3, checkpoint_path=path)
+    settings = th.load(path, weights_only=True)["settings"]
+    assert {"feature_mean", "feature_std", "obs_mean"}.isdisjoint(settings["encoder_config"])
+    assert set(settings["encoder_config"]) == {"observation_shape", "features_dim", "net_arch", "activation_fn",
+                                               "output_activation"}
+    pretrain_encoder(hopper_data, steps=6, checkpoint_path=path, **SMALL)  # resumes
+
+
 @pytest.mark.parametrize("reward_scaling", ["minmax", "standardize", None])
 def test_reward_normalisation_does_not_touch_dataset_rewards(hopper_data, reward_scaling):
     rewards_before = hopper_data.rewards.copy()

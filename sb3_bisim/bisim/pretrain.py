@@ -357,7 +357,10 @@ class BisimPretrainer:
         """What a checkpoint must agree on to be resumed by this pretrainer."""
         settings = dict(objective=self.objective.to_dict(), batch_size=self.batch_size, learning_rate=self.learning_rate,
                         target_update=self.target_update, seed=self.seed, n_transitions=len(self.dataset),
-                        encoder_config={k: v for k, v in self.encoder.config.items() if k not in ("obs_mean", "obs_std")})
+                        # the feature normalisation is set after pretraining (TD3BC), never here: left out, so that
+                        # checkpoints from before it existed keep matching
+                        encoder_config={k: v for k, v in self.encoder.config.items()
+                                        if k not in ("obs_mean", "obs_std", "feature_mean", "feature_std")})
         if self.latent_dynamics:  # only then: older checkpoints of plain SimSR / MICo keep matching
             settings["latent_dynamics"] = True
         return settings
