@@ -135,6 +135,23 @@ def test_one_encoder_file_per_agent(dataset, tmp_path: Path):
                         agents[1].actor.features_extractor.state_dict()["mlp.0.weight"])
 
 
+def test_agents_train_on_normalised_features_as_single_runs_do(dataset, tmp_path: Path):
+    th.manual_seed(7)
+    encoder = BisimEncoder(dataset.observation_space, features_dim=16, net_arch=[32, 16], output_activation=False)
+    encoder.save(tmp_path / "encoder.pt")
+    extractor = dict(features_extractor_class=BisimEncoder, features_extractor_kwargs=dict(pretrained=str(
+        tmp_path / "encoder.pt")))
+    agent = train_seeds(dataset, (5,), 60, encoders=[tmp_path / "encoder.pt"], normalize_features=True, **SETTINGS)[0]
+    single = TD3BC("MlpPolicy", None, dataset=dataset, seed=5, replay_buffer_kwargs=dict(device_sampling=True),
+                   batch_size=64, normalize_features=True, policy_kwargs=dict(net_arch=[64, 64], **extractor))
+    single.set_logger(configure(None, []))
+    single.learn(60)
+    assert agent.actor.features_extractor.feature_normalizer is not None
+    cached = agent._feature_buffer.observations[:, 0]
+    assert np.abs(cached.mean(0)).max() < 1e-4  # the stacked agents learnt from the normalised features
+    assert worst_difference(agent, single) < ATOL
+
+
 def test_callback_sees_written_back_models_at_sb3s_steps(dataset):
     seen = []
 
