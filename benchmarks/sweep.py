@@ -12,20 +12,26 @@ no RS), ``mico_ebs`` (expectile 0.7, no RS; the paper excludes MICo+RS), both MI
 departure from the paper: without it MICo diverges on hopper, see ``benchmarks/mico_stability.py``), and
 ``d3rlpy_td3bc`` (d3rlpy's TD3PlusBC on the same raw states, run in ``benchmarks/.venv-d3rlpy`` by
 ``benchmarks/d3rlpy_runner.py``; made by ``benchmarks/setup_d3rlpy.sh``, skipped with a message when it is missing).
+``sb3_bisim.variants`` has the others: the appendix's ablations, the representation baselines (``curl``,
+``driml``, ``homer``, ``inverse``, ``simsr_full``, ``mico_dyn``) and the ``_norm`` variants (TD3BC on the frozen
+features normalised with their dataset mean and std; not the paper's).
 
 Pixel protocols: ``pixels`` (the paper's V-D4RL table in this package's MuJoCo-pixel form, 8 datasets
-``{halfcheetah,walker2d}-{medium,medium-replay,medium-expert,expert}-pixels64-v5``, variants ``drqbc``,
-``drqbc_simsr_rs_ebs``, ``drqbc_mico_ebs_dyn`` of ``sb3_bisim.variants.PIXEL_VARIANTS``; for a GPU) and
+``{halfcheetah,walker2d}-{medium,medium-replay,medium-expert,expert}-pixels64-v5``, the 7 variants of
+``sb3_bisim.variants.PIXEL_VARIANTS``; for a GPU) and
 ``pixels-smoke`` (32 px, 3000 hopper-medium transitions, a few hundred updates on a CPU: a SMOKE TEST whose scores
 say nothing about learning; ``benchmarks/pixels_sweep.py`` runs it and writes its report). Their cells are DrQ+BC
 runs of the same pipeline (``TrainConfig(algo="drqbc")``): run folders, checkpoints and exact resume as above.
 
 Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 5 to 14 min
 each (mean 9.5 min over the 42 cells run two at a time on 2 cores), 6.7 core-hours: about 3.4 hours on 2 cores;
-it resumes cell by cell, and inside a cell from its last checkpoint), ``full`` (the paper's) and ``tiny``
-(tests). Datasets whose behaviour policy is not bundled yet are reported and skipped.
+it resumes cell by cell, and inside a cell from its last checkpoint), ``paper12`` (the paper's twelve datasets,
+shortened), ``ablations``, ``representations`` (the baselines on four datasets), ``normalized`` (the ``_norm``
+variants), ``full`` (the paper's) and ``tiny`` (tests); ``--dry-run`` lists a protocol's cells and their cost.
+A cell that another protocol ran with the same settings is copied (``reused_from``), not rerun; ``--reuse-only``
+copies those and runs nothing. Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
-    python benchmarks/sweep.py [--protocol mini|full|tiny] [--tiny] [--datasets a,b] [--variants a,b] [--seeds 0,1]
+    python benchmarks/sweep.py [--protocol NAME] [--tiny] [--datasets a,b] [--variants a,b] [--seeds 0,1]
                                [--workers N] [--backend local|ray] [--ray-address auto] [--dry-run] [--reuse-only]
 """
 
