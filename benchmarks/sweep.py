@@ -302,6 +302,19 @@ def reuse_cell(cell: Cell, source: pathlib.Path) -> None:
     write_json_atomically(cell.path, record)
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else ``platform.processor()``): float results of the same
+    cell can differ in rounding between CPUs (MKL and oneDNN pick kernels by instruction set), and MICo's pretraining
+    amplifies such differences, so a cell records where it ran."""
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def package_versions() -> dict[str, str]:
     import gymnasium
     import mujoco
@@ -515,6 +528,7 @@ def _run_cell(cell: Cell, name: str, d3rlpy_python: str | None, write: bool) -> 
         "versions": package_versions(),
         "git_commit": git_commit(),
         "host": platform.node(),
+        "cpu": cpu_model(),
         "niceness": os.nice(0) if hasattr(os, "nice") else None,
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }

@@ -58,6 +58,7 @@ def test_tiny_sweep_writes_one_file_per_cell(tiny_sweep: tuple[pathlib.Path, dic
         assert record["final_normalized_score"] == record["eval"]["normalized_scores"][-1]
         assert record["settings"]["protocol"]["td3bc_steps"] == 50 and record["wall_time_s"] > 0
         assert record["versions"]["stable_baselines3"]
+        assert record["cpu"] == sweep.cpu_model() != ""  # where it ran: rounding differs between CPUs
         if record["variant"] == "simsr_rs_ebs":  # pretraining curves: start, 25, 50
             assert record["effective_dim"]["steps"] == [0, 25, 50]
             assert len(record["residual_mean"]["values"]) == 3
