@@ -47,6 +47,7 @@ import os
 import pathlib
 import platform
 import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -498,9 +499,15 @@ def run_cell(cell: Cell, d3rlpy_python: str | None = None, write: bool = True, r
         claim_path(cell).unlink(missing_ok=True)
 
 
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and its waited-for children (the d3rlpy runner) so far."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
 def _run_cell(cell: Cell, name: str, d3rlpy_python: str | None, write: bool) -> dict[str, Any]:
     _single_thread()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), _cpu_seconds()
     try:
         _ensure_dataset(cell)
         if VARIANTS[cell.variant].backend == "d3rlpy":
@@ -521,6 +528,8 @@ def _run_cell(cell: Cell, name: str, d3rlpy_python: str | None, write: bool) -> 
         "final_normalized_score": float(scores[-1]) if scores else None,
         **result,
         "wall_time_s": wall,
+        # this attempt's CPU time: the cost of a cell whatever else shared the cores (its wall time is not then)
+        "cpu_time_s": _cpu_seconds() - cpu_start,
         "settings": {"protocol": dataclasses.asdict(cell.protocol), "protocol_description": cell.protocol.describe(),
                      "variant": VARIANTS[cell.variant].as_dict(), "dataset_path": cell.dataset_path,
                      "td3bc": {"alpha": 2.5, "batch_size": 256, "learning_rate": 3e-4, "net_arch": [256, 256],
@@ -637,7 +646,10 @@ def estimate_cost(cells: Sequence[Cell], out_root: str | os.PathLike) -> tuple[f
     for record in records:
         p = record["settings"]["protocol"]
         steps = p["td3bc_steps"] + (p["pretrain_steps"] if record.get("pretrain_settings") else 0)
-        by_variant.setdefault(record["variant"], []).append(record["wall_time_s"] / max(steps, 1))
+        # CPU seconds where recorded: a cell's wall time grows with what else ran on the cores
+        seconds = record["cpu_time_s"] if record.get("cpu_time_s") and not record.get("pretrain_resumed_at") else \
+            record["wall_time_s"]
+        by_variant.setdefault(record["variant"], []).append(seconds / max(steps, 1))
     overall = float(sum(sum(v) for v in by_variant.values()) / sum(len(v) for v in by_variant.values()))
     total = 0.0
     for cell in cells:

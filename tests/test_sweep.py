@@ -59,6 +59,7 @@ def test_tiny_sweep_writes_one_file_per_cell(tiny_sweep: tuple[pathlib.Path, dic
         assert record["settings"]["protocol"]["td3bc_steps"] == 50 and record["wall_time_s"] > 0
         assert record["versions"]["stable_baselines3"]
         assert record["cpu"] == sweep.cpu_model() != ""  # where it ran: rounding differs between CPUs
+        assert record["cpu_time_s"] > 0
         if record["variant"] == "simsr_rs_ebs":  # pretraining curves: start, 25, 50
             assert record["effective_dim"]["steps"] == [0, 25, 50]
             assert len(record["residual_mean"]["values"]) == 3
@@ -424,7 +425,9 @@ def test_cost_estimate_scales_each_variants_seconds_per_step(tmp_path: pathlib.P
     records = {"mico/seed0": record("mico", 1000.0, True),  # 2 s per step (500 steps)
                "td3bc/seed0": record("td3bc", 400.0, False),  # 1 s per step
                "mico/seed1": record("mico", 50.0, True, resumed_at=[200]),  # resumed: left out
-               "mico/seed2": record("mico", 5.0, True, td3bc_wall_time_s=30.0)}  # counted one attempt only: left out
+               "mico/seed2": record("mico", 5.0, True, td3bc_wall_time_s=30.0),  # counted one attempt only: left out
+               # its CPU seconds, not its wall time (the cores were shared): 1 s per step as the other td3bc cell
+               "td3bc/seed1": record("td3bc", 4000.0, False, cpu_time_s=400.0)}
     for name, payload in records.items():
         path = tmp_path / "other" / "hopper-medium-v5" / f"{name}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -434,4 +437,4 @@ def test_cost_estimate_scales_each_variants_seconds_per_step(tmp_path: pathlib.P
     hours, basis = sweep.estimate_cost(cells, tmp_path)
     # mico_norm at mico's 2 s per step over 50 steps, td3bc at 1 s per step over 40
     assert hours * 3600 == pytest.approx(2.0 * 50 + 1.0 * 40)
-    assert "from 2 finished cells" in basis
+    assert "from 3 finished cells" in basis
