@@ -373,7 +373,7 @@ def _run_sb3_bisim(cell: Cell) -> dict[str, Any]:
     # a cell interrupted mid-way resumes from its checkpoint, bit-identically (sb3_bisim.experiment)
     result = run_train(config, run_folder(cell))
     record: dict[str, Any] = {"eval": result.evaluations, "pretrain_settings": config.pretrain, **result.diagnostics,
-                              "wall_time_before_resume_s": 0.0, "td3bc_wall_time_s": result.wall_time_s}
+                              "td3bc_wall_time_s": result.wall_time_s}
     if config.pretrain is not None:
         record["pretrain_wall_time_s"] = result.pretrain_wall_time_s
     if config.pretrain is None or result.pretrain_wall_time_s is not None:
@@ -520,8 +520,7 @@ def _run_cell(cell: Cell, name: str, d3rlpy_python: str | None, write: bool) -> 
             write_outcome(cell, failure)
         return failure
     # the stages' own accumulated seconds when known (a resumed cell's earlier attempts count), else this attempt's
-    wall = result.pop("cell_wall_time_s", None) or time.perf_counter() - start + result.get("wall_time_before_resume_s",
-                                                                                             0.0)
+    wall = result.pop("cell_wall_time_s", None) or time.perf_counter() - start
     scores = result["eval"]["normalized_scores"]
     payload = {
         "protocol": cell.protocol.name, "dataset": cell.dataset, "variant": cell.variant, "seed": cell.seed,

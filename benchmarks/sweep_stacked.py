@@ -98,8 +98,8 @@ def train_group(cells: Sequence[sweep.Cell], device: str = "cpu") -> dict[sweep.
         share = wall / len(cells)
         records[cell] = {"eval": {"steps": list(callback.timesteps), "normalized_scores": list(callback.normalized_scores),
                                   "mean_returns": list(callback.mean_rewards)},
-                         "pretrain_settings": config.pretrain, **curves, "wall_time_before_resume_s": 0.0,
-                         "td3bc_wall_time_s": share, "cell_wall_time_s": pretrain_s + share, "backend": "stacked",
+                         "pretrain_settings": config.pretrain, **curves, "td3bc_wall_time_s": share,
+                         "cell_wall_time_s": pretrain_s + share, "backend": "stacked",
                          "stacked": {"seeds": [c.seed for c in cells], "wall_time_s": wall, "device": str(device),
                                      "sampling": "device_sampling (torch generator per seed)"}}
         if config.pretrain is not None:

@@ -394,7 +394,21 @@ def _drop_off_schedule(callbacks: Sequence[BaseCallback], steps: Sequence[int]) 
                     setattr(cb, k, [entry for entry in getattr(cb, k) if entry[0] != step])
 
 
-class _TrainCheckpoint(BaseCallback):
+class _TimedCallback(BaseCallback):
+    """A callback that keeps a stage's wall seconds across resumes: ``wall_time_s`` of the earlier (interrupted)
+    attempts plus the time since this one started."""
+
+    def __init__(self, wall_time_s: float = 0.0):
+        super().__init__()
+        self.wall_time_s = wall_time_s
+        self._start = time.perf_counter()
+
+    def elapsed(self) -> float:
+        """Seconds of the stage so far, earlier attempts included."""
+        return self.wall_time_s + time.perf_counter() - self._start
+
+
+class _TrainCheckpoint(_TimedCallback):
     """Saves ``checkpoint.zip`` every ``every`` gradient steps: SB3's zip plus :data:`RESUME_MEMBER`.
 
     SB3 calls back after counting step t and before its gradient step, so t - 1 steps are done; the checkpoint
@@ -404,11 +418,9 @@ class _TrainCheckpoint(BaseCallback):
 
     def __init__(self, path: pathlib.Path, every: int, callbacks: Sequence[BaseCallback], wall_time_s: float = 0.0,
                  resume_state: dict[str, Any] | None = None):
-        super().__init__()
+        super().__init__(wall_time_s)
         self.path, self.every, self.callbacks = path, every, callbacks
         self.resume_state = resume_state
-        self.wall_time_s = wall_time_s
-        self._start = time.perf_counter()
 
     def _on_training_start(self) -> None:
         self._start = time.perf_counter()
@@ -417,9 +429,6 @@ class _TrainCheckpoint(BaseCallback):
             self.model.set_sampler_state(self.resume_state.get("sampler"))  # the device-sampling generator's
             self.logger.name_to_value.update(self.resume_state["logger"]["values"])
             self.logger.name_to_count.update(self.resume_state["logger"]["counts"])
-
-    def elapsed(self) -> float:
-        return self.wall_time_s + time.perf_counter() - self._start
 
     def _on_step(self) -> bool:
         done = self.model.num_timesteps - 1
@@ -460,7 +469,7 @@ def read_resume_state(path: pathlib.Path) -> dict[str, Any]:
     return state
 
 
-class _PretrainCheckpoint(BaseCallback):
+class _PretrainCheckpoint(_TimedCallback):
     """Saves the pretrainer's checkpoint every ``every`` steps, after the diagnostics of that step.
 
     The diagnostics' histories go to ``diagnostics.json`` first, then the checkpoint: a kill between the two leaves
@@ -469,15 +478,9 @@ class _PretrainCheckpoint(BaseCallback):
 
     def __init__(self, trainer: BisimPretrainer, path: pathlib.Path, sidecar: pathlib.Path, every: int,
                  callbacks: Sequence[BaseCallback], total: int, wall_time_s: float = 0.0):
-        super().__init__()
+        super().__init__(wall_time_s)
         self.trainer, self.path, self.sidecar, self.every = trainer, path, sidecar, every
         self.callbacks, self.total = callbacks, total
-        self.wall_time_s = wall_time_s  # of the earlier attempts
-        self._start = time.perf_counter()
-
-    def elapsed(self) -> float:
-        """Seconds of pretraining so far, earlier (interrupted) attempts included."""
-        return self.wall_time_s + time.perf_counter() - self._start
 
     def _on_step(self) -> bool:
         step = self.trainer.num_timesteps

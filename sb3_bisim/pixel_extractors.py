@@ -158,11 +158,9 @@ class PixelBisimEncoder(BisimEncoder):
         return self.convnet(observations.float() / 255.0 - 0.5)
 
     def raw_features(self, observations: th.Tensor) -> th.Tensor:
+        # forward is BisimEncoder's: these features (feature_normalizer is always None here)
         hidden = self.conv_features(observations)
         return self.head(hidden.detach() if self.detach_convnet else hidden)
-
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        return self.raw_features(observations)
 
     def set_feature_normalization(self, mean: Any, std: Any = None) -> PixelBisimEncoder:
         """Not for image encoders: the trunk's ``LayerNorm`` already normalises the features (None is accepted)."""

@@ -115,12 +115,7 @@ class _OwnContextViewer(OffScreenViewer):
         context, con = getattr(self, "opengl_context", None), getattr(self, "con", None)
         if context is not None and con is not None and not getattr(self, "_con_freed", False):
             self._con_freed = True
-            as_current = getattr(context, "as_current", None)  # mujoco's EGL, OSMesa and GLFW contexts have it
-            if as_current is not None:
-                with as_current():  # the previous context is current again afterwards
-                    con.free()
-            else:
-                context.make_current()
+            with context.as_current():  # mujoco's EGL, OSMesa and GLFW contexts: the previous one is current after
                 con.free()
         super().free()
 
