@@ -362,7 +362,8 @@ CLAIMS: tuple[tuple[str, str, str, str, str], ...] = (
     ("MICo+EBS on normalised features at or above TD3BC", "mico_ebs_norm", "td3bc", "not_below",
      "ours (feature scale)"),
 )
-#: an "equal" claim holds when the mean difference is within this many normalised points and within 2 SE of 0
+#: the margin, in normalised points, of the "equal" (both bounds within it) and "not_below" (lower bound above
+#: minus it) claims: a difference smaller than this is not one the sweep's seeds could tell apart from noise
 EQUAL_TOLERANCE = 5.0
 
 
@@ -393,7 +394,18 @@ def paired_differences(records: list[dict[str, Any]], a: str, b: str, dataset: s
 
 
 def claim_verdict(differences: list[float], kind: str) -> tuple[float, float, str]:
-    """Mean difference, its standard error and a verdict under a stated rule (2 standard errors).
+    """Mean difference, its standard error and a verdict from the interval mean +- 2 SE (about 95%).
+
+    With ``lo, hi = mean -+ 2 SE`` and the margin ``m`` (:data:`EQUAL_TOLERANCE`):
+
+    - ``greater`` (a above b): supported when ``lo > 0``, contradicted when ``hi < 0``;
+    - ``not_below`` (a at or above b, a non-inferiority claim): contradicted when ``hi < 0`` (a significantly
+      below b), supported when ``lo > -m`` (a loss larger than the margin is ruled out);
+    - ``equal`` (the same learner): supported when ``-m < lo`` and ``hi < m`` (the interval inside the margin, an
+      equivalence test), contradicted when the interval lies wholly outside it;
+
+    and otherwise not resolved. A wide interval resolves nothing: a noisy difference near 0 does not support
+    ``equal`` or ``not_below``.
 
     :param differences: paired differences ``a - b``
     :param kind: ``greater``, ``not_below`` or ``equal``
@@ -406,13 +418,14 @@ def claim_verdict(differences: list[float], kind: str) -> tuple[float, float, st
         mean = float(differences[0]) if differences else math.nan
         return mean, math.nan, "too few runs"
     mean, se = mean_and_standard_error(differences)
+    lo, hi, margin = mean - 2 * se, mean + 2 * se, EQUAL_TOLERANCE
     if kind == "greater":
-        verdict = "supported" if mean > 2 * se else "contradicted" if mean < -2 * se else "not resolved"
+        verdict = "supported" if lo > 0 else "contradicted" if hi < 0 else "not resolved"
     elif kind == "not_below":
-        verdict = "contradicted" if mean < -2 * se else "supported"
+        verdict = "contradicted" if hi < 0 else "supported" if lo > -margin else "not resolved"
     else:
-        verdict = ("supported" if abs(mean) <= EQUAL_TOLERANCE and abs(mean) <= 2 * se + 1e-12 else
-                   "contradicted" if abs(mean) > EQUAL_TOLERANCE and abs(mean) > 2 * se else "not resolved")
+        verdict = ("supported" if -margin < lo and hi < margin else
+                   "contradicted" if lo > margin or hi < -margin else "not resolved")
     return mean, se, verdict
 
 
@@ -427,9 +440,11 @@ def claims_markdown(records: list[dict[str, Any]]) -> list[str]:
     """The section that sets the sweep's numbers against the paper's claims, overall."""
     lines = ["## The paper's claims against these runs", "",
              "Paired differences of the final score, a - b, over the (dataset, seed) pairs where both finished; "
-             "mean ± standard error. Rule: *greater* is supported when the mean is above 2 SE and contradicted below "
-             "-2 SE; *at or above* is contradicted below -2 SE; *equal* is supported when |mean| <= "
-             f"{EQUAL_TOLERANCE:g} points and <= 2 SE. A short protocol with few seeds is weak evidence either way.", "",
+             "mean ± standard error. Rule, on the interval mean ± 2 SE: *greater* is supported when the interval is "
+             "above 0 and contradicted when it is below 0; *at or above* is contradicted when it is below 0 and "
+             f"supported when it is above -{EQUAL_TOLERANCE:g} points (a larger loss ruled out); *equal* is supported "
+             f"when it lies within ±{EQUAL_TOLERANCE:g} points and contradicted when it lies wholly outside; otherwise "
+             "not resolved. A short protocol with few seeds is weak evidence either way.", "",
              "| claim | paper | a - b | difference | pairs | a > b in | verdict |", "|---|---|---|---|---|---|---|"]
     for claim, a, b, kind, where in CLAIMS:
         differences = paired_differences(records, a, b)

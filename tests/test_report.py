@@ -250,6 +250,15 @@ def test_claims_use_paired_differences_and_the_stated_rule() -> None:
     assert report.claim_verdict([1.0, -1.0, 0.5], "equal")[2] == "supported"
     assert report.claim_verdict([20.0, 21.0, 22.0], "equal")[2] == "contradicted"
     assert report.claim_verdict([3.0], "equal")[2] == "too few runs"
+    # on the interval mean +- 2 SE: a noisy difference near 0 resolves neither "at or above" nor "equal" ...
+    noisy = [-20.0, 15.0, -10.0, 5.0]  # mean -2.5, SE 7.8
+    assert report.claim_verdict(noisy, "not_below")[2] == "not resolved"
+    assert report.claim_verdict(noisy, "equal")[2] == "not resolved"
+    # ... a small, precise loss is within the margin (supported), a precise one beyond it is not
+    assert report.claim_verdict([-3.0, -3.5, -4.0], "equal")[2] == "supported"
+    assert report.claim_verdict([-3.0, -3.5, -4.0], "not_below")[2] == "contradicted"  # significantly below
+    assert report.claim_verdict([-1.0, 2.0, -3.0, 0.5], "not_below")[2] == "supported"
+    assert report.claim_verdict([4.0, 6.0, 8.0], "equal")[2] == "not resolved"  # interval [2.4, 9.6] straddles 5
     with pytest.raises(ValueError, match="kind: expected"):
         report.claim_verdict([1.0, 2.0], "bigger")
     text = "\n".join(report.claims_markdown(records))
