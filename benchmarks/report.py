@@ -245,7 +245,7 @@ def probability_of_improvement(records: list[dict[str, Any]], reps: int = REPS,
                                seed: int = 0) -> dict[tuple[str, str], dict[str, Any]]:
     """rliable's P(a > b) over the datasets both variants have, with its 95% stratified bootstrap interval.
 
-    :return: ``{(a, b): {"p", "low", "high", "datasets"}}`` for :func:`improvement_pairs`
+    :return: ``{(a, b): {"p", "low", "high", "datasets", "runs_per_dataset"}}`` for :func:`improvement_pairs`
     """
     library, metrics = _rliable()
     pairs = {}
@@ -264,8 +264,17 @@ def probability_of_improvement(records: list[dict[str, Any]], reps: int = REPS,
     out = {}
     for (a, b), (x, _) in pairs.items():
         low, high = np.ravel(intervals[f"{a} > {b}"])
-        out[(a, b)] = {"p": float(points[f"{a} > {b}"]), "low": float(low), "high": float(high), "datasets": x.shape[1]}
+        out[(a, b)] = {"p": float(points[f"{a} > {b}"]), "low": float(low), "high": float(high), "datasets": x.shape[1],
+                       "runs_per_dataset": min(x.shape[0], pairs[(a, b)][1].shape[0])}
     return out
+
+
+def _interval(statistic: dict[str, Any], spec: str) -> str:
+    """``[low, high]``, or n/a with one run per dataset (the stratified bootstrap resamples each dataset's runs:
+    with one, every replicate is the point estimate, and its "interval" says nothing about the spread)."""
+    if statistic["runs_per_dataset"] < 2:
+        return "n/a (1 run per dataset)"
+    return f"[{statistic['low']:{spec}}, {statistic['high']:{spec}}]"
 
 
 def statistics_markdown(statistics: dict[str, Any]) -> list[str]:
@@ -277,7 +286,7 @@ def statistics_markdown(statistics: dict[str, Any]) -> list[str]:
     lines = [f"## IQM over all datasets (rliable, 95% stratified bootstrap interval, {reps} replicates)", "",
              "| variant | IQM | 95% CI | datasets | runs per dataset |", "|---|---|---|---|---|"]
     for variant, s in statistics["iqm"].items():
-        lines.append(f"| {variant} | {s['iqm']:.1f} | [{s['low']:.1f}, {s['high']:.1f}] | {s['datasets']} | "
+        lines.append(f"| {variant} | {s['iqm']:.1f} | {_interval(s, '.1f')} | {s['datasets']} | "
                      f"{s['runs_per_dataset']} |")
     columns = [int(np.argmin(np.abs(profile_taus - tau))) for tau in PROFILE_TABLE_TAUS]
     lines += ["", "## Performance profiles (rliable: fraction of runs with a final score above the threshold)", "",
@@ -293,7 +302,7 @@ def statistics_markdown(statistics: dict[str, Any]) -> list[str]:
     if improvement:
         lines += ["![probability of improvement](improvement.png)", "",
                   "| a | b | P(a > b) | 95% CI | datasets |", "|---|---|---|---|---|"]
-        lines += [f"| {a} | {b} | {s['p']:.2f} | [{s['low']:.2f}, {s['high']:.2f}] | {s['datasets']} |"
+        lines += [f"| {a} | {b} | {s['p']:.2f} | {_interval(s, '.2f')} | {s['datasets']} |"
                   for (a, b), s in improvement.items()]
     else:
         lines.append("No pair of the paper's claims has both variants yet.")

@@ -118,17 +118,34 @@ def test_iqm_and_interval_are_rliables_over_the_first_n_seeds_of_each_dataset(pa
     assert stats_["td3bc"]["low"] < stats_["td3bc"]["high"]
 
 
+def test_with_one_run_per_dataset_the_report_gives_no_bootstrap_interval(partial_sweep) -> None:
+    """A stratified bootstrap of one run per dataset returns the point estimate every time: no interval to show."""
+    _, records = partial_sweep
+    statistics = report.compute_statistics(records, reps=REPS)
+    assert statistics["iqm"]["mico_ebs"]["low"] == statistics["iqm"]["mico_ebs"]["high"]  # degenerate
+    lines = report.statistics_markdown(statistics)
+    iqm_section = lines[:next(i for i, line in enumerate(lines) if line.startswith("## Performance profiles"))]
+    rows = {line.split(" | ")[0].strip("| "): line for line in iqm_section if line.startswith("| ")}
+    assert "| n/a (1 run per dataset) | 2 | 1 |" in rows["mico_ebs"]
+    td3bc = statistics["iqm"]["td3bc"]
+    assert f"| [{td3bc['low']:.1f}, {td3bc['high']:.1f}] | 3 | 3 |" in rows["td3bc"]
+    improvement = [line for line in lines if line.startswith("| mico_ebs | mico |")]
+    assert improvement and "n/a (1 run per dataset)" in improvement[0]
+
+
 def test_probability_of_improvement_and_profiles_are_rliables(partial_sweep) -> None:
     _, records = partial_sweep
     improvement = report.probability_of_improvement(records, reps=REPS)
     # simsr_rs beats simsr on every run of their one common dataset; simsr_rs_ebs beats simsr_rs everywhere
-    assert improvement[("simsr_rs", "simsr")] == {"p": 1.0, "low": 1.0, "high": 1.0, "datasets": 1}
+    assert improvement[("simsr_rs", "simsr")] == {"p": 1.0, "low": 1.0, "high": 1.0, "datasets": 1,
+                                                  "runs_per_dataset": 3}
     assert improvement[("simsr_rs_ebs", "simsr_rs")]["p"] == 1.0
     # mico_ebs vs mico over the two datasets mico_ebs has: P by hand (Mann-Whitney U / (n_x n_y), averaged)
     by_hand = np.mean([stats.mannwhitneyu([36.0], [35.0, 36.0, 37.0], alternative="greater")[0] / 3,
                        stats.mannwhitneyu([47.0], [45.0, 46.0, 47.0], alternative="greater")[0] / 3])
     assert improvement[("mico_ebs", "mico")]["p"] == pytest.approx(by_hand)
     assert improvement[("mico_ebs", "mico")]["datasets"] == 2
+    assert improvement[("mico_ebs", "mico")]["runs_per_dataset"] == 1  # mico_ebs: one run on each of its datasets
     taus = np.array([0.0, 40.0, 50.0])
     profiles, bands = report.performance_profiles(records, taus, reps=50)
     scores = [r["final_normalized_score"] for r in records if r["variant"] == "td3bc"]
