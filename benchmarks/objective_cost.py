@@ -23,6 +23,7 @@ import time
 import numpy as np
 import torch as th
 from speed_td3bc import random_dataset
+from sweep import cpu_model
 
 from sb3_bisim.bisim import BisimPretrainer
 from sb3_bisim.bisim.pixel_pretrain import PixelBisimPretrainer
@@ -100,7 +101,8 @@ def main(argv: list[str] | None = None) -> dict:
                            "rounds": args.rounds, "threads": args.threads, "act_dim": 3,
                            **({"image": [9, args.pixels, args.pixels], "encoder": "PixelBisimEncoder defaults"}
                               if args.pixels else {"obs_dim": 11, "encoder": "256-256-256 ReLU"})},
-              "machine": {"processor": platform.processor() or platform.machine(), "torch": th.__version__}}
+              "machine": {"processor": platform.processor() or platform.machine(), "cpu": cpu_model(),
+                          "torch": th.__version__}}
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(record, indent=2) + "\n")
     return record
