@@ -262,10 +262,10 @@ def probability_of_improvement(records: list[dict[str, Any]], reps: int = REPS,
             {f"{a} > {b}": xy for (a, b), xy in pairs.items()}, metrics.probability_of_improvement, reps=reps,
             random_state=np.random.RandomState(seed))
     out = {}
-    for (a, b), (x, _) in pairs.items():
+    for (a, b), (x, y) in pairs.items():
         low, high = np.ravel(intervals[f"{a} > {b}"])
         out[(a, b)] = {"p": float(points[f"{a} > {b}"]), "low": float(low), "high": float(high), "datasets": x.shape[1],
-                       "runs_per_dataset": min(x.shape[0], pairs[(a, b)][1].shape[0])}
+                       "runs_per_dataset": min(x.shape[0], y.shape[0])}
     return out
 
 
