@@ -11,7 +11,18 @@ fixed-batch residual mean and the effective dimension (srank), for several seeds
   ``authors`` in the older ``benchmarks/results/mico_stability.json``, which it is not);
 - ``d4rl``: D4RL-style next states at terminal rows (``terminal_next_state="d4rl"``), EMA 0.05: the authors' setting;
 - ``terminal_mask``: true next states with the next-state term dropped for pairs touching a terminal transition;
-- ``slow_target``: true next states with target EMA 0.005 per step (TD3's Polyak rate).
+- ``slow_target``: true next states with target EMA 0.005 per step (TD3's Polyak rate);
+- ``dynamics``: MICo with the latent dynamics ensemble (``latent_dynamics=True``, terminal mask: the sweep's
+  ``mico_dyn``), whose sampled next latent ``mu + sigma * eps`` is the bisimulation target's, as in the authors' code;
+- ``dynamics_mean``: the same with the ensemble member's mean ``mu`` as the next latent (a probe made here by
+  swapping :meth:`LatentDynamics.sample` for the run, not a package option; the same random draws are made).
+
+For the two dynamics settings each row also has ``sigma``: the mean sigma of the sampled member at each evaluation.
+The run that found the divergence of ``mico_dyn`` on walker2d-medium (issue 16):
+
+    OMP_NUM_THREADS=1 python benchmarks/mico_stability.py --dataset ~/.sb3_bisim/datasets/walker2d-medium-v5-n200000-s0.hdf5 \
+        --steps 1000 --every 100 --settings dynamics,dynamics_mean,terminal_mask --seeds 0,1 \
+        --json benchmarks/results/mico_dynamics_walker2d.json
 
 The default run is the probe of issue 13 (MICo, expectile 0.7, raw rewards, 4,000 hopper-random-v5 transitions,
 3,000 steps, seeds 0 and 1; the dataset is generated into ``$SB3_BISIM_DATA`` when missing):
@@ -25,13 +36,16 @@ The older hopper-medium-v5 run: ``--dataset hopper-medium-v5 --size 200000 --ste
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import torch as th
 
 from sb3_bisim import load_dataset, pretrain_encoder
+from sb3_bisim.bisim.dynamics import LatentDynamics
 from sb3_bisim.callbacks import BisimResidualCallback, EffectiveDimensionCallback
 from sb3_bisim.utils import write_json_atomically
 
@@ -40,7 +54,33 @@ SETTINGS = {
     "d4rl": dict(target_update=0.05, terminal_mask=False, terminal_next_state="d4rl"),
     "terminal_mask": dict(target_update=0.05, terminal_mask=True, terminal_next_state="true"),
     "slow_target": dict(target_update=0.005, terminal_mask=False, terminal_next_state="true"),
+    "dynamics": dict(target_update=0.05, terminal_mask=True, terminal_next_state="true", latent_dynamics=True),
+    "dynamics_mean": dict(target_update=0.05, terminal_mask=True, terminal_next_state="true", latent_dynamics=True),
 }
+#: the settings whose bisimulation target takes the ensemble member's mean instead of a sample
+MEAN_TARGET = {"dynamics_mean"}
+
+
+@contextlib.contextmanager
+def _dynamics_probe(mean: bool, sigmas: list[float]) -> Iterator[None]:
+    """While active, :meth:`LatentDynamics.sample` records the sampled member's mean sigma in ``sigmas`` and, with
+    ``mean``, returns the member's mean ``mu`` (after the same draws of member and noise, so that the generator's
+    stream is the sample's)."""
+    original = LatentDynamics.sample
+
+    @th.no_grad()
+    def sample(self: LatentDynamics, latent: th.Tensor, action: th.Tensor, generator: th.Generator) -> th.Tensor:
+        index = int(th.randint(self.n_members, (1,), generator=generator, device=generator.device))
+        mu, log_sigma = self._member_forward(index, th.cat([latent, action.to(latent.dtype)], dim=-1))
+        eps = th.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        sigmas.append(float(log_sigma.exp().mean()))
+        return mu if mean else mu + log_sigma.exp() * eps
+
+    LatentDynamics.sample = sample  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        LatentDynamics.sample = original  # type: ignore[method-assign]
 
 
 class FeatureNorm(EffectiveDimensionCallback):
@@ -59,12 +99,18 @@ class FeatureNorm(EffectiveDimensionCallback):
 
 def run(dataset, name: str, steps: int, every: int, expectile: float, seed: int) -> dict:
     norm, residual = FeatureNorm(every), BisimResidualCallback(every)
-    start = time.perf_counter()
-    pretrain_encoder(dataset, objective="mico", expectile=expectile, reward_scaling=None, reward_scale=1.0, steps=steps,
-                     batch_size=256, seed=seed, device="cpu", callback=[norm, residual], **SETTINGS[name])
-    return {"setting": name, **SETTINGS[name], "expectile": expectile, "seed": seed, "steps": [s for s, _ in norm.norms],
-            "residual_mean": [v for _, v in residual.residual_means], "feature_norm": [v for _, v in norm.norms],
-            "effective_dim": [v for _, v in norm.effective_dims], "wall_time_s": time.perf_counter() - start}
+    start, sigmas = time.perf_counter(), []
+    probe = _dynamics_probe(name in MEAN_TARGET, sigmas) if SETTINGS[name].get("latent_dynamics") else contextlib.nullcontext()
+    with probe:
+        pretrain_encoder(dataset, objective="mico", expectile=expectile, reward_scaling=None, reward_scale=1.0,
+                         steps=steps, batch_size=256, seed=seed, device="cpu", callback=[norm, residual], **SETTINGS[name])
+    steps_at = [s for s, _ in norm.norms]
+    row = {"setting": name, **SETTINGS[name], "expectile": expectile, "seed": seed, "steps": steps_at,
+           "residual_mean": [v for _, v in residual.residual_means], "feature_norm": [v for _, v in norm.norms],
+           "effective_dim": [v for _, v in norm.effective_dims], "wall_time_s": time.perf_counter() - start}
+    if sigmas:  # sigma of the update at each evaluation step (sigmas[t - 1] is update t's)
+        row["sigma"] = [sigmas[max(s, 1) - 1] for s in steps_at]
+    return row
 
 
 def summary(rows: list[dict], at: list[int]) -> dict[str, dict[str, list[float]]]:
@@ -119,9 +165,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
             rows.append(row)
             print(f"\n{name} seed {seed}: target EMA {row['target_update']}, terminal mask {row['terminal_mask']}, "
                   f"terminal next state {row['terminal_next_state']} ({row['wall_time_s']:.0f} s)")
-            print(f"{'step':>7} {'residual mean':>15} {'feature norm':>13} {'srank':>6}")
-            for step, res, nrm, dim in zip(row["steps"], row["residual_mean"], row["feature_norm"], row["effective_dim"]):
-                print(f"{step:>7} {res:>15.4g} {nrm:>13.4g} {dim:>6}")
+            header = f"{'step':>7} {'residual mean':>15} {'feature norm':>13} {'srank':>6}"
+            print(header + (f" {'sigma':>9}" if "sigma" in row else ""))
+            sigmas = row.get("sigma", [None] * len(row["steps"]))
+            for step, res, nrm, dim, sigma in zip(row["steps"], row["residual_mean"], row["feature_norm"],
+                                                  row["effective_dim"], sigmas):
+                print(f"{step:>7} {res:>15.4g} {nrm:>13.4g} {dim:>6}" + (f" {sigma:>9.3g}" if sigma is not None else ""))
     at = sorted({750, args.steps} & set(rows[0]["steps"]))
     table = summary(rows, at)
     print("\nmean feature norm per seed:")
