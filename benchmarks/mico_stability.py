@@ -14,8 +14,8 @@ fixed-batch residual mean and the effective dimension (srank), for several seeds
 - ``slow_target``: true next states with target EMA 0.005 per step (TD3's Polyak rate);
 - ``dynamics``: MICo with the latent dynamics ensemble (``latent_dynamics=True``, terminal mask: the sweep's
   ``mico_dyn``), whose sampled next latent ``mu + sigma * eps`` is the bisimulation target's, as in the authors' code;
-- ``dynamics_mean``: the same with the ensemble member's mean ``mu`` as the next latent (a probe made here by
-  swapping :meth:`LatentDynamics.sample` for the run, not a package option; the same random draws are made).
+- ``dynamics_mean``: the same with the ensemble member's mean ``mu`` as the next latent
+  (``dynamics_target="mean"``, not the authors'; the same random draws are made).
 
 For the two dynamics settings each row also has ``sigma``: the mean sigma of the sampled member at each evaluation.
 The run that found the divergence of ``mico_dyn`` on walker2d-medium (issue 16):
@@ -36,16 +36,15 @@ The older hopper-medium-v5 run: ``--dataset hopper-medium-v5 --size 200000 --ste
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_bisim import load_dataset, pretrain_encoder
-from sb3_bisim.bisim.dynamics import LatentDynamics
+from sb3_bisim.bisim.dynamics import squash_log_sigma
 from sb3_bisim.callbacks import BisimResidualCallback, EffectiveDimensionCallback
 from sb3_bisim.utils import write_json_atomically
 
@@ -55,32 +54,31 @@ SETTINGS = {
     "terminal_mask": dict(target_update=0.05, terminal_mask=True, terminal_next_state="true"),
     "slow_target": dict(target_update=0.005, terminal_mask=False, terminal_next_state="true"),
     "dynamics": dict(target_update=0.05, terminal_mask=True, terminal_next_state="true", latent_dynamics=True),
-    "dynamics_mean": dict(target_update=0.05, terminal_mask=True, terminal_next_state="true", latent_dynamics=True),
+    "dynamics_mean": dict(target_update=0.05, terminal_mask=True, terminal_next_state="true", latent_dynamics=True,
+                          dynamics_target="mean"),
 }
-#: the settings whose bisimulation target takes the ensemble member's mean instead of a sample
-MEAN_TARGET = {"dynamics_mean"}
 
 
-@contextlib.contextmanager
-def _dynamics_probe(mean: bool, sigmas: list[float]) -> Iterator[None]:
-    """While active, :meth:`LatentDynamics.sample` records the sampled member's mean sigma in ``sigmas`` and, with
-    ``mean``, returns the member's mean ``mu`` (after the same draws of member and noise, so that the generator's
-    stream is the sample's)."""
-    original = LatentDynamics.sample
+class SigmaRecorder(BaseCallback):
+    """Keeps the mean sigma of the ensemble member drawn for each update's bisimulation target.
 
-    @th.no_grad()
-    def sample(self: LatentDynamics, latent: th.Tensor, action: th.Tensor, generator: th.Generator) -> th.Tensor:
-        index = int(th.randint(self.n_members, (1,), generator=generator, device=generator.device))
-        mu, log_sigma = self._member_forward(index, th.cat([latent, action.to(latent.dtype)], dim=-1))
-        eps = th.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-        sigmas.append(float(log_sigma.exp().mean()))
-        return mu if mean else mu + log_sigma.exp() * eps
+    Forward hooks on the members: the target's draw is the one member pass made without gradient (the dynamics loss
+    runs every member with gradient)."""
 
-    LatentDynamics.sample = sample  # type: ignore[method-assign]
-    try:
-        yield
-    finally:
-        LatentDynamics.sample = original  # type: ignore[method-assign]
+    def __init__(self) -> None:
+        super().__init__()
+        self.sigmas: list[float] = []
+
+    def _init_callback(self) -> None:
+        for member in self.model.heads["dynamics"].members:
+            member.register_forward_hook(self._record)
+
+    def _record(self, module: th.nn.Module, inputs: tuple, output: th.Tensor) -> None:
+        if not th.is_grad_enabled():
+            self.sigmas.append(float(squash_log_sigma(output.chunk(2, dim=-1)[1]).exp().mean()))
+
+    def _on_step(self) -> bool:
+        return True
 
 
 class FeatureNorm(EffectiveDimensionCallback):
@@ -99,11 +97,11 @@ class FeatureNorm(EffectiveDimensionCallback):
 
 def run(dataset, name: str, steps: int, every: int, expectile: float, seed: int) -> dict:
     norm, residual = FeatureNorm(every), BisimResidualCallback(every)
-    start, sigmas = time.perf_counter(), []
-    probe = _dynamics_probe(name in MEAN_TARGET, sigmas) if SETTINGS[name].get("latent_dynamics") else contextlib.nullcontext()
-    with probe:
-        pretrain_encoder(dataset, objective="mico", expectile=expectile, reward_scaling=None, reward_scale=1.0,
-                         steps=steps, batch_size=256, seed=seed, device="cpu", callback=[norm, residual], **SETTINGS[name])
+    start, sigma = time.perf_counter(), SigmaRecorder()
+    callbacks = [norm, residual, sigma] if SETTINGS[name].get("latent_dynamics") else [norm, residual]
+    pretrain_encoder(dataset, objective="mico", expectile=expectile, reward_scaling=None, reward_scale=1.0,
+                     steps=steps, batch_size=256, seed=seed, device="cpu", callback=callbacks, **SETTINGS[name])
+    sigmas = sigma.sigmas
     steps_at = [s for s, _ in norm.norms]
     row = {"setting": name, **SETTINGS[name], "expectile": expectile, "seed": seed, "steps": steps_at,
            "residual_mean": [v for _, v in residual.residual_means], "feature_norm": [v for _, v in norm.norms],

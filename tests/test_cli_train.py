@@ -95,6 +95,15 @@ def test_pretrain_trains_a_baseline_objective(data_file, tmp_path):
     assert "bisim/residual_mean" not in (out / "progress.csv").read_text()  # a baseline has no residual
 
 
+def test_pretrain_with_latent_dynamics_and_the_mean_target(data_file, tmp_path):
+    out = tmp_path / "dyn"
+    assert main(["pretrain", str(data_file), "--objective", "mico", "--latent-dynamics", "--terminal-mask",
+                 "--dynamics-target", "mean", "--steps", "5", "--batch-size", "32", "--diagnostics-every", "0",
+                 "--no-progress", "--out", str(out)]) == 0
+    metadata = BisimEncoder.load(out / "encoder.pt").metadata
+    assert (metadata["latent_dynamics"], metadata["dynamics_target"], metadata["terminal_mask"]) == (True, "mean", True)
+
+
 def test_pretrain_never_replaces_an_encoder_without_force(data_file, tmp_path, capsys):
     out = tmp_path / "again"
     args = ["pretrain", str(data_file), "--steps", "5", "--batch-size", "16", "--diagnostics-every", "0",

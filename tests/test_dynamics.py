@@ -69,6 +69,21 @@ def test_sample_is_one_member_plus_noise_and_deterministic_for_a_generator():
     assert len(members) > 1
 
 
+def test_mean_is_the_drawn_members_mu_after_the_same_draws():
+    th.manual_seed(0)
+    model = LatentDynamics(4, 2, n_members=3, hidden_dim=8)
+    latent, action = th.randn(6, 4), th.randn(6, 2)
+    for seed in range(4):  # several members
+        generator, sampling = th.Generator().manual_seed(seed), th.Generator().manual_seed(seed)
+        mean = model.sample(latent, action, generator, mean=True)
+        model.sample(latent, action, sampling)
+        by_hand = th.Generator().manual_seed(seed)
+        index = int(th.randint(3, (1,), generator=by_hand))
+        th.testing.assert_close(mean, model(latent, action)[0][index].detach())
+        # the noise was drawn too: the stream goes on as after a sample
+        assert th.equal(generator.get_state(), sampling.get_state())
+
+
 def test_bad_sizes_are_refused():
     with pytest.raises(ValueError, match="n_members=0"):
         LatentDynamics(4, 2, n_members=0)

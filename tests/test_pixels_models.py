@@ -89,6 +89,17 @@ def test_pixel_latent_dynamics_loss_matches_its_equation_on_fixed_tensors() -> N
     assert any(not th.equal(a, b) for a, b in zip(before, dynamics.parameters(), strict=True))
 
 
+def test_pixel_pretraining_takes_the_mean_dynamics_target() -> None:
+    runs = {target: pretrain_pixel_encoder(_dataset(), objective="mico", steps=2, batch_size=8, latent_dynamics=True,
+                                           terminal_mask=True, dynamics_target=target, seed=0,
+                                           encoder_kwargs=dict(features_dim=8), device="cpu")
+            for target in ("sample", "mean")}
+    assert [runs[t].metadata["dynamics_target"] for t in runs] == ["sample", "mean"]
+    # the same seed and draws, another next latent: the second step's encoder differs
+    sample, mean = runs["sample"].state_dict(), runs["mean"].state_dict()
+    assert any(not th.equal(sample[k], mean[k]) for k in sample)
+
+
 def test_pretrain_pixel_encoder_is_deterministic_and_uses_augmented_batches() -> None:
     data = _dataset()
     a = pretrain_pixel_encoder(data, steps=2, batch_size=8, encoder_kwargs=dict(features_dim=8), device="cpu")

@@ -13,6 +13,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_bisim.bisim import BisimPretrainer, dynamics_loss, pretrain_encoder, simsr_loss
 from sb3_bisim.bisim.representation_losses import inverse_loss
 from sb3_bisim.callbacks import BisimResidualCallback, EffectiveDimensionCallback
+from sb3_bisim.errors import ModelFileError
 from sb3_bisim.experiment import PretrainConfig, run_pretrain
 from sb3_bisim.extractors import BisimEncoder
 
@@ -28,9 +29,10 @@ OBJECTIVES = {
     "inverse": dict(objective="inverse"),
     "simsr_full": dict(objective="simsr", latent_dynamics=True),
     "mico_dyn": dict(objective="mico", latent_dynamics=True, terminal_mask=True),
+    "mico_dyn_mean": dict(objective="mico", latent_dynamics=True, terminal_mask=True, dynamics_target="mean"),
 }
 HEADS = {"curl": ["curl"], "curl_noise": ["curl"], "driml": ["driml"], "homer": ["homer"], "inverse": ["inverse"],
-         "simsr_full": ["dynamics"], "mico_dyn": ["dynamics"]}
+         "simsr_full": ["dynamics"], "mico_dyn": ["dynamics"], "mico_dyn_mean": ["dynamics"]}
 
 
 @pytest.fixture(scope="module")
@@ -173,6 +175,40 @@ def test_simsr_full_bootstraps_through_the_dynamics_sample(tiny_data):
     assert any(not th.allclose(a, b) for a, b in zip(total_grad, bisim_grad))
 
 
+def test_the_mean_dynamics_target_bootstraps_through_the_drawn_members_mu(tiny_data):
+    trainer = BisimPretrainer(tiny_data, **OBJECTIVES["mico_dyn_mean"], **SMALL)
+    objective, dynamics = trainer.objective, trainer.heads["dynamics"]
+    index = trainer.sample_indices()
+    state = trainer.generator.get_state()
+    loss, _ = trainer.compute_loss(index)
+    after = trainer.generator.get_state()
+    obs, actions, rewards = trainer.observations[index], trainer.actions[index], trainer.scaled_rewards[index]
+    terminals = trainer.terminals[index]
+    with th.no_grad():
+        z, z_target = trainer.encoder(obs), trainer.target_encoder(obs)
+        generator = th.Generator().set_state(state)
+        member = int(th.randint(dynamics.n_members, (1,), generator=generator))  # the draw the sample makes first
+        mus, log_sigmas = dynamics(z_target, actions)
+        eps = th.randn(mus[member].shape, generator=generator)
+        dyn = dynamics_loss(mus, log_sigmas, trainer.encoder(trainer.next_observations[index]))
+        through_mu, _ = objective.loss_from_embeddings(z, z_target, mus[member], rewards, terminals)
+        through_sample, _ = objective.loss_from_embeddings(z, z_target, mus[member] + log_sigmas[member].exp() * eps,
+                                                           rewards, terminals)
+    th.testing.assert_close(loss.detach(), through_mu + dyn)
+    assert abs(float(through_mu) - float(through_sample)) > 1e-6
+    # the noise is drawn all the same: the generator is where the sampled target leaves it
+    assert th.equal(after, generator.get_state())
+    encoder = trainer.learn(2)
+    assert encoder.metadata["dynamics_target"] == "mean" and trainer._settings()["dynamics_target"] == "mean"
+
+
+def test_a_sampled_target_checkpoint_is_not_resumed_with_the_mean_target(tiny_data, tmp_path):
+    path = tmp_path / "pretrain.ckpt"
+    BisimPretrainer(tiny_data, **OBJECTIVES["mico_dyn"], **SMALL).learn(10, checkpoint_path=path)
+    with pytest.raises(ModelFileError, match="other settings"):
+        BisimPretrainer(tiny_data, **OBJECTIVES["mico_dyn_mean"], **SMALL).learn(20, checkpoint_path=path)
+
+
 def test_diagnostics_callbacks(tiny_data):
     effective, residual = EffectiveDimensionCallback(10, n_samples=64), BisimResidualCallback(10, batch_size=32)
     with pytest.warns(UserWarning, match="'driml', not a bisimulation objective") as record:
@@ -195,6 +231,9 @@ def test_diagnostics_callbacks(tiny_data):
 @pytest.mark.parametrize(("kwargs", "match"), [
     (dict(objective="curl", expectile=0.6), r"\['expectile'\] apply to the bisimulation objectives"),
     (dict(objective="homer", latent_dynamics=True), "latent_dynamics"),
+    (dict(objective="mico", dynamics_target="mean"), "dynamics_target='mean' applies with latent_dynamics=True"),
+    (dict(objective="mico", latent_dynamics=True, dynamics_target="median"),
+     r"dynamics_target: expected one of \['sample', 'mean'\], got 'median'"),
     (dict(objective="simsr", objective_kwargs=dict(augmentation="ras")), "objective_kwargs"),
     (dict(objective="curl", objective_kwargs=dict(score_dim=4)), r"curl does not read \['score_dim'\]"),
     (dict(objective="curl", objective_kwargs=dict(augmentation="crop")), "augmentation"),

@@ -10,6 +10,10 @@ As in the authors' code (zanghyu/Offline_Bisimulation, ``transition_model.py``, 
   and latent dimensions; the model's input ``phi(s)`` is *not* detached, so the loss trains the encoder too;
 - the bisimulation target's next latent is a sample ``mu + sigma * eps`` of one member drawn at random, on
   ``[target_phi(s), a]``, without gradient (:meth:`LatentDynamics.sample`);
+- not the authors': ``mean=True`` gives the member's mean ``mu`` instead (the pretrainers' ``dynamics_target="mean"``).
+  With MICo, whose distance holds the norm term ``(|x|^2 + |y|^2) / 2``, the sample's noise adds about
+  ``sum(sigma^2)`` to the target; on walker2d-medium sigma then ran to its bound and the features diverged, which the
+  mean target did not (``benchmarks/results/mico_dynamics_walker2d.json``);
 - Adam with learning rate 3e-4 and weight decay 1e-7, gradient norm clipped at 0.25 (:data:`OPTIMIZER_KWARGS`,
   :data:`GRAD_CLIP`); the two losses are summed before one backward pass.
 
@@ -27,6 +31,8 @@ from torch import nn
 #: the bounds of sigma (the authors' ``min_sigma`` and ``max_sigma``)
 SIGMA_MIN, SIGMA_MAX = 1e-4, 10.0
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = math.log(SIGMA_MIN), math.log(SIGMA_MAX)
+#: the next latents the bisimulation target can bootstrap through: the authors' sample, or the member's mean
+DYNAMICS_TARGETS = ("sample", "mean")
 #: the authors' optimiser of the dynamics model (``decoder_weight_lambda`` is its weight decay)
 OPTIMIZER_KWARGS = {"lr": 3e-4, "weight_decay": 1e-7}
 #: the authors' gradient-norm clip of the dynamics model's parameters (not of the encoder's)
@@ -99,19 +105,21 @@ class LatentDynamics(nn.Module):
         return dynamics_loss(mu, log_sigma, next_latent)
 
     @th.no_grad()
-    def sample(self, latent: th.Tensor, action: th.Tensor, generator: th.Generator) -> th.Tensor:
+    def sample(self, latent: th.Tensor, action: th.Tensor, generator: th.Generator, mean: bool = False) -> th.Tensor:
         """A next latent ``mu + sigma * eps`` from one member drawn at random, without gradient.
 
         :param latent: the target encoder's embeddings of the states, shape (B, d)
         :param action: the actions, shape (B, |A|)
         :param generator: draws the member, then the noise (on the device of ``latent``)
-        :return: the sampled next latents, shape (B, d)
+        :param mean: return the drawn member's mean ``mu`` instead of the sample (not the authors'). The noise is
+            drawn all the same, so the generator's stream, hence every later batch, is the sample's
+        :return: the next latents, shape (B, d)
         """
         index = int(th.randint(self.n_members, (1,), generator=generator, device=generator.device))
         mu, log_sigma = self._member_forward(index, th.cat([latent, action.to(latent.dtype)], dim=-1))
         eps = th.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-        return mu + log_sigma.exp() * eps
+        return mu if mean else mu + log_sigma.exp() * eps
 
 
-__all__ = ["GRAD_CLIP", "LOG_SIGMA_MAX", "LOG_SIGMA_MIN", "OPTIMIZER_KWARGS", "LatentDynamics", "dynamics_loss",
-           "squash_log_sigma"]
+__all__ = ["DYNAMICS_TARGETS", "GRAD_CLIP", "LOG_SIGMA_MAX", "LOG_SIGMA_MIN", "OPTIMIZER_KWARGS", "LatentDynamics",
+           "dynamics_loss", "squash_log_sigma"]

@@ -60,7 +60,8 @@ class PixelBisimPretrainer(BisimPretrainer):
     def __init__(self, dataset: Any, objective: str = "simsr", expectile: float | None = None,
                  reward_scaling: str | None = AUTO, reward_scale: float | None = None, gamma: float = 0.99,
                  batch_size: int = 256, learning_rate: float = 3e-4, target_update: float = 0.05, beta: float = 0.1,
-                 terminal_mask: bool = False, latent_dynamics: bool = False, augmentation_pad: int = 4,
+                 terminal_mask: bool = False, latent_dynamics: bool = False, dynamics_target: str = "sample",
+                 augmentation_pad: int = 4,
                  objective_kwargs: dict[str, Any] | None = None, encoder_kwargs: dict[str, Any] | None = None,
                  seed: int = 0, device: th.device | str = "auto", logger: Logger | None = None,
                  log_dir: str | None = None, verbose: int = 0):
@@ -78,8 +79,8 @@ class PixelBisimPretrainer(BisimPretrainer):
         self.objective = _make_objective(dataset, objective, objective_kwargs, latent_dynamics, dict(
             expectile=expectile, reward_scaling=reward_scaling, reward_scale=reward_scale, gamma=gamma, beta=beta,
             terminal_mask=terminal_mask, terminal_next_state="true"))
-        self._init_settings(latent_dynamics, batch_size, learning_rate, target_update, terminal_mask, "true", seed,
-                            device, logger, log_dir, verbose)
+        self._init_settings(latent_dynamics, dynamics_target, batch_size, learning_rate, target_update, terminal_mask,
+                            "true", seed, device, logger, log_dir, verbose)
         self.augmentation_pad = int(augmentation_pad)
         self._init_networks(lambda: PixelBisimEncoder(dataset.observation_space, **dict(encoder_kwargs or {})))
         # per-row arrays on the device; the images are gathered per batch (a fresh random shift per gather)
@@ -123,6 +124,7 @@ def pretrain_pixel_encoder(
     beta: float = 0.1,
     terminal_mask: bool = False,
     latent_dynamics: bool = False,
+    dynamics_target: str = "sample",
     augmentation_pad: int = 4,
     objective_kwargs: dict[str, Any] | None = None,
     encoder_kwargs: dict[str, Any] | None = None,
@@ -146,6 +148,8 @@ def pretrain_pixel_encoder(
 
     :param dataset: an :class:`ImageDataset`, or a pixel dataset id / file / V-D4RL folder
     :param latent_dynamics: add the authors' latent dynamics ensemble (the paper uses it for MICo on pixels)
+    :param dynamics_target: ``"sample"`` (the authors') or ``"mean"``: the dynamics model's next latent in the
+        bisimulation target (see :func:`~sb3_bisim.bisim.pretrain.pretrain_encoder`)
     :param augmentation_pad: pad of the random shift (DrQ: 4; 0 turns augmentation off, not allowed for CURL)
     :param objective_kwargs: a baseline's settings (:class:`~sb3_bisim.bisim.objective.RepresentationObjective`)
     :param encoder_kwargs: ``PixelBisimEncoder`` arguments (``features_dim``, ``n_filters``, ``n_layers``)
@@ -155,8 +159,8 @@ def pretrain_pixel_encoder(
                                    reward_scale=reward_scale, gamma=gamma, batch_size=batch_size,
                                    learning_rate=learning_rate, target_update=target_update, beta=beta,
                                    terminal_mask=terminal_mask, latent_dynamics=latent_dynamics,
-                                   augmentation_pad=augmentation_pad, objective_kwargs=objective_kwargs,
-                                   encoder_kwargs=encoder_kwargs, seed=seed,
+                                   dynamics_target=dynamics_target, augmentation_pad=augmentation_pad,
+                                   objective_kwargs=objective_kwargs, encoder_kwargs=encoder_kwargs, seed=seed,
                                    device=device, logger=logger, log_dir=log_dir, verbose=verbose)
     return trainer.learn(steps, callback=callback, progress_bar=progress_bar, log_interval=log_interval,
                          checkpoint_path=checkpoint_path, checkpoint_freq=checkpoint_freq)

@@ -29,7 +29,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import get_device, polyak_update
 
-from sb3_bisim.bisim.dynamics import GRAD_CLIP, OPTIMIZER_KWARGS, LatentDynamics
+from sb3_bisim.bisim.dynamics import DYNAMICS_TARGETS, GRAD_CLIP, OPTIMIZER_KWARGS, LatentDynamics
 from sb3_bisim.bisim.objective import AUTO, REPRESENTATION_OBJECTIVES, BisimObjective, RepresentationObjective
 from sb3_bisim.bisim.representation_losses import (
     CurlHead,
@@ -134,6 +134,7 @@ class BisimPretrainer:
         terminal_mask: bool = False,
         terminal_next_state: str = "true",
         latent_dynamics: bool = False,
+        dynamics_target: str = "sample",
         objective_kwargs: dict[str, Any] | None = None,
         encoder_kwargs: dict[str, Any] | None = None,
         seed: int = 0,
@@ -149,7 +150,7 @@ class BisimPretrainer:
         if getattr(self.objective, "augmentation", None) == "shift" and self.objective.name == "curl":
             raise ValueError(f"{dataset.source}: objective_kwargs: key 'augmentation': 'shift' (the random shift) is "
                              "CURL's augmentation of image datasets; on states use 'ras' or 'noise'")
-        self._init_settings(latent_dynamics, batch_size, learning_rate, target_update, terminal_mask,
+        self._init_settings(latent_dynamics, dynamics_target, batch_size, learning_rate, target_update, terminal_mask,
                             terminal_next_state, seed, device, logger, log_dir, verbose)
 
         encoder_kwargs = dict(encoder_kwargs or {})
@@ -171,13 +172,19 @@ class BisimPretrainer:
         self.terminals = th.as_tensor(dataset.terminals, device=self.device)
         self.actions = th.as_tensor(dataset.actions.reshape(len(dataset), -1), **as_tensor)
 
-    def _init_settings(self, latent_dynamics: bool, batch_size: int, learning_rate: float, target_update: float,
-                       terminal_mask: bool, terminal_next_state: str, seed: int, device: th.device | str,
-                       logger: Logger | None, log_dir: str | None, verbose: int) -> None:
+    def _init_settings(self, latent_dynamics: bool, dynamics_target: str, batch_size: int, learning_rate: float,
+                       target_update: float, terminal_mask: bool, terminal_next_state: str, seed: int,
+                       device: th.device | str, logger: Logger | None, log_dir: str | None, verbose: int) -> None:
         """The checks and settings shared by the state and image pretrainers (``dataset`` and ``objective`` set)."""
         dataset = self.dataset
         self.is_bisimulation = isinstance(self.objective, BisimObjective)
         self.latent_dynamics = bool(latent_dynamics)
+        if dynamics_target not in DYNAMICS_TARGETS:
+            raise ValueError(f"dynamics_target: expected one of {list(DYNAMICS_TARGETS)}, got {dynamics_target!r}")
+        if dynamics_target != "sample" and not self.latent_dynamics:
+            raise ValueError(f"dynamics_target={dynamics_target!r} applies with latent_dynamics=True only (it chooses "
+                             "the dynamics model's next latent)")
+        self.dynamics_target = dynamics_target
         if batch_size <= 0 or not 0.0 < target_update <= 1.0:
             raise ValueError(f"expected batch_size > 0 and target_update in (0, 1], got {batch_size} and {target_update}")
         n_terminals = int(np.count_nonzero(dataset.terminals))
@@ -281,7 +288,7 @@ class BisimPretrainer:
         with th.no_grad():
             z_target = self.target_encoder(observations)
             source = F.normalize(z_target, dim=1) if simsr else z_target
-            next_z = dynamics.sample(source, actions, self.generator)
+            next_z = dynamics.sample(source, actions, self.generator, mean=self.dynamics_target == "mean")
             # sg(phi(s')): the online encoder's next embedding is a label of the dynamics loss
             next_latent = self.encoder(self.next_observations[index])
         bisim_loss, residual = self.objective.loss_from_embeddings(z, None if simsr else z_target, next_z,
@@ -363,6 +370,8 @@ class BisimPretrainer:
                                         if k not in ("obs_mean", "obs_std", "feature_mean", "feature_std")})
         if self.latent_dynamics:  # only then: older checkpoints of plain SimSR / MICo keep matching
             settings["latent_dynamics"] = True
+        if self.dynamics_target != "sample":  # likewise for older checkpoints with dynamics
+            settings["dynamics_target"] = self.dynamics_target
         return settings
 
     def save_checkpoint(self, path: str | os.PathLike) -> None:
@@ -481,6 +490,7 @@ class BisimPretrainer:
                                  "seed": self.seed, "dataset": self.dataset.source, "env_id": self.dataset.env_id}
         if self.latent_dynamics:
             self.encoder.metadata["latent_dynamics"] = True
+            self.encoder.metadata["dynamics_target"] = self.dynamics_target
         self.encoder.target_state_dict = None if self.target_encoder is None else {
             k: v.detach().clone() for k, v in self.target_encoder.state_dict().items()}
         return self.encoder
@@ -534,6 +544,7 @@ def pretrain_encoder(
     terminal_mask: bool = False,
     terminal_next_state: str = "true",
     latent_dynamics: bool = False,
+    dynamics_target: str = "sample",
     objective_kwargs: dict[str, Any] | None = None,
     encoder_kwargs: dict[str, Any] | None = None,
     seed: int = 0,
@@ -585,6 +596,10 @@ def pretrain_encoder(
         (``sb3_bisim.bisim.dynamics``) with the encoder, and bootstrap the bisimulation target through its sampled
         next latent instead of the target encoder's embedding of the dataset's next state (SimSR_full); the two
         losses are summed
+    :param dynamics_target: with ``latent_dynamics``, the next latent of the bisimulation target: ``"sample"`` (the
+        default, the authors'), a drawn member's ``mu + sigma * eps``, or ``"mean"``, the member's ``mu`` (not the
+        authors'). MICo's norm term takes in the sample's noise; on walker2d-medium that drove sigma to its bound and
+        the features to diverge, which ``"mean"`` prevented (``benchmarks/mico_stability.py``)
     :param objective_kwargs: settings of a baseline objective, fields of
         :class:`~sb3_bisim.bisim.objective.RepresentationObjective` (CURL's ``augmentation``, DRIML's
         ``score_dim``, HOMER's ``n_abstract_states``...)
@@ -608,8 +623,8 @@ def pretrain_encoder(
     settings = dict(objective=objective, expectile=expectile, reward_scaling=reward_scaling, reward_scale=reward_scale,
                     gamma=gamma, batch_size=batch_size, learning_rate=learning_rate, target_update=target_update,
                     beta=beta, terminal_mask=terminal_mask, latent_dynamics=latent_dynamics,
-                    encoder_kwargs=encoder_kwargs, seed=seed, device=device, logger=logger, log_dir=log_dir,
-                    verbose=verbose)
+                    dynamics_target=dynamics_target, encoder_kwargs=encoder_kwargs, seed=seed, device=device,
+                    logger=logger, log_dir=log_dir, verbose=verbose)
     trainer = _pretrainer_for(as_dataset(dataset), terminal_next_state, objective_kwargs, settings)
     return trainer.learn(steps, callback=callback, progress_bar=progress_bar, log_interval=log_interval,
                          checkpoint_path=checkpoint_path, checkpoint_freq=checkpoint_freq)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from sb3_bisim.bisim.dynamics import DYNAMICS_TARGETS
 from sb3_bisim.bisim.objective import ALL_OBJECTIVES
 from sb3_bisim.cli.common import (
     REWARD_SCALINGS,
@@ -29,7 +30,7 @@ def objective_settings(args: argparse.Namespace, prefix: str = "") -> dict[str, 
     if scaling is not None:
         settings["reward_scaling"] = reward_scaling(scaling)
     for name in ("reward_scale", "gamma", "batch_size", "learning_rate", "terminal_mask", "terminal_next_state",
-                 "latent_dynamics"):
+                 "latent_dynamics", "dynamics_target"):
         value = getattr(args, f"{prefix}{name}", None)
         if value is not None and value is not False:
             settings[name] = value
@@ -72,6 +73,9 @@ def add_objective_options(p: argparse.ArgumentParser, prefix: str = "") -> None:
     p.add_argument(f"--{prefix}latent-dynamics", action="store_true",
                    help="SimSR / MICo: learn the authors' latent dynamics ensemble and bootstrap through its samples "
                         "(SimSR_full)")
+    p.add_argument(f"--{prefix}dynamics-target", choices=DYNAMICS_TARGETS, default=None,
+                   help="with --latent-dynamics: the next latent bootstrapped through: sample (the authors', default) "
+                        "or mean (the drawn member's mean; keeps MICo from diverging where sigma grows)")
 
 
 def add_frame_stack_option(p: argparse.ArgumentParser) -> None:
