@@ -96,15 +96,16 @@ def _variants(records: list[dict[str, Any]]) -> list[str]:
 
 
 def planned_cells(records: list[dict[str, Any]]) -> dict[str, int] | None:
-    """Cells per variant in the protocol's grid, read from the records' ``settings.protocol``.
+    """Cells per variant in the protocol's grid, read from the ``settings.protocol`` of the newest record (by
+    ``finished_at``: a protocol that grew counts its new cells once one of its cells ran with it).
 
     The grid is every dataset x seed for the protocol's ``variants`` and the datasets its ``extra`` names; records
     of an older protocol without ``variants`` count the variants seen on every dataset.
 
     :return: ``{variant: planned cells}``, or None when no record has the protocol's settings
     """
-    spec = next((r["settings"]["protocol"] for r in records if isinstance(r.get("settings"), dict)
-                 and isinstance(r["settings"].get("protocol"), dict)), None)
+    with_spec = [r for r in records if isinstance(r.get("settings"), dict) and isinstance(r["settings"].get("protocol"), dict)]
+    spec = max(with_spec, key=lambda r: str(r.get("finished_at", "")))["settings"]["protocol"] if with_spec else None
     if spec is None or "datasets" not in spec or "seeds" not in spec:
         return None
     datasets, seeds = list(spec["datasets"]), list(spec["seeds"])

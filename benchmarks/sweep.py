@@ -183,10 +183,13 @@ PROTOCOLS: dict[str, Protocol] = {
     "representations": Protocol("representations", _FOUR, (0, 1, 2), 200_000, 10_000, 50_000, 10_000, 5, 500,
                                 note="the paper's representation baselines (its table is on V-D4RL pixels; here on "
                                 "states) at the paper12 steps: 200k transitions (medium-expert too), 3 seeds, 10k "
-                                "pretraining + 50k TD3+BC steps, 5 evaluation episodes every 10k steps and 10 at the end",
+                                "pretraining + 50k TD3+BC steps, 5 evaluation episodes every 10k steps and 10 at the end; "
+                                "and, not the paper's, mico_dyn_mean on walker2d-medium, where mico_dyn diverged",
                                 checkpoint_every=10_000, final_eval_episodes=10,
                                 variants=("curl", "driml", "homer", "inverse", "simsr_full", "mico_dyn", "simsr_rs_ebs",
-                                          "td3bc")),
+                                          "td3bc"),
+                                # not the paper's: mico_dyn's fix, where mico_dyn diverged
+                                extra=(("mico_dyn_mean", ("walker2d-medium-v5",)),)),
     "normalized": Protocol("normalized", ("halfcheetah-medium-replay-v5", "halfcheetah-expert-v5", "hopper-medium-v5",
                                           "walker2d-medium-v5"), (0, 1, 2), 200_000, 10_000, 50_000, 10_000, 5, 500,
                            note="not the paper's: TD3BC on the frozen features normalised with their dataset mean and "

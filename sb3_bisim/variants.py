@@ -89,6 +89,9 @@ REPRESENTATION_BASELINES: MappingProxyType = _table(
             dict(_SIMSR_RS, expectile=0.6, latent_dynamics=True)),
     Variant("mico_dyn", "MICo + EBS with the latent dynamics ensemble, expectile 0.7, no RS, terminal mask",
             dict(_MICO, expectile=0.7, latent_dynamics=True)),
+    # not the authors': mico_dyn bootstrapping through the drawn member's mean (mico_dyn diverged on walker2d-medium)
+    Variant("mico_dyn_mean", "mico_dyn with the dynamics member's mean mu as the next latent, not a sample (not the "
+            "authors')", dict(_MICO, expectile=0.7, latent_dynamics=True, dynamics_target="mean")),
 )
 
 #: not the paper's: the main MICo and SimSR variants with TD3BC on the frozen features normalised with their dataset

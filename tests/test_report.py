@@ -97,6 +97,16 @@ def test_partial_sweep_says_how_many_cells_of_how_many_are_in(partial_sweep, tmp
     assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # atomic writes left no temp
 
 
+def test_the_grid_is_the_newest_records_protocol(tmp_path: pathlib.Path) -> None:
+    old, grown = _protocol(["td3bc"]), _protocol(["td3bc"], extra=[["mico_dyn_mean", ["b-medium-v5"]]])
+    records = [write_cell(tmp_path, old, "a-medium-v5", "td3bc", 0, 40.0),
+               write_cell(tmp_path, grown, "b-medium-v5", "td3bc", 0, 41.0)]
+    records[0]["finished_at"], records[1]["finished_at"] = "2026-12-17T02:00:00Z", "2026-12-16T02:00:00Z"
+    assert report.planned_cells(records) == {"td3bc": 9}  # the newest ran with the old grid
+    records[1]["finished_at"] = "2026-12-18T02:00:00Z"
+    assert report.planned_cells(records) == {"td3bc": 9, "mico_dyn_mean": 3}
+
+
 def test_iqm_and_interval_are_rliables_over_the_first_n_seeds_of_each_dataset(partial_sweep) -> None:
     _, records = partial_sweep
     stats_ = report.iqm_by_variant(records, reps=REPS)
