@@ -81,30 +81,16 @@ class SigmaRecorder(BaseCallback):
         return True
 
 
-class FeatureNorm(EffectiveDimensionCallback):
-    """The effective-dimension callback, also keeping the mean L2 norm of the fixed batch's features."""
-
-    def __init__(self, every: int) -> None:
-        super().__init__(every=every, n_samples=2048)
-        self.norms: list[tuple[int, float]] = []
-
-    def evaluate(self) -> tuple[int, int]:
-        out = super().evaluate()
-        with th.no_grad():
-            self.norms.append((self.num_timesteps, float(self._encoder(self._observations).norm(dim=1).mean())))
-        return out
-
-
 def run(dataset, name: str, steps: int, every: int, expectile: float, seed: int) -> dict:
-    norm, residual = FeatureNorm(every), BisimResidualCallback(every)
+    norm, residual = EffectiveDimensionCallback(every, n_samples=2048), BisimResidualCallback(every)
     start, sigma = time.perf_counter(), SigmaRecorder()
     callbacks = [norm, residual, sigma] if SETTINGS[name].get("latent_dynamics") else [norm, residual]
     pretrain_encoder(dataset, objective="mico", expectile=expectile, reward_scaling=None, reward_scale=1.0,
                      steps=steps, batch_size=256, seed=seed, device="cpu", callback=callbacks, **SETTINGS[name])
     sigmas = sigma.sigmas
-    steps_at = [s for s, _ in norm.norms]
+    steps_at = [s for s, _ in norm.feature_norms]
     row = {"setting": name, **SETTINGS[name], "expectile": expectile, "seed": seed, "steps": steps_at,
-           "residual_mean": [v for _, v in residual.residual_means], "feature_norm": [v for _, v in norm.norms],
+           "residual_mean": [v for _, v in residual.residual_means], "feature_norm": [v for _, v in norm.feature_norms],
            "effective_dim": [v for _, v in norm.effective_dims], "wall_time_s": time.perf_counter() - start}
     if sigmas:  # sigma of the update at each evaluation step (sigmas[t - 1] is update t's)
         row["sigma"] = [sigmas[max(s, 1) - 1] for s in steps_at]

@@ -180,11 +180,14 @@ class EffectiveDimensionCallback(_PeriodicDiagnostic):
 
     Logs ``bisim/effective_dim`` (srank_delta, delta 0.01, Kumar et al. 2021) and ``bisim/effective_dim_eig``
     (the number of eigenvalues of ``Z^T Z`` above 1e-3, BPR's count, Zang et al. 2023; it depends on the batch
-    size, which is fixed here). The paper's reward-scaling figure shows SimSR's collapse without RS with it.
+    size, which is fixed here). The paper's reward-scaling figure shows SimSR's collapse without RS with it. Also
+    logs ``bisim/feature_norm``, the features' mean L2 norm on the same batch: MICo's distance is unbounded, and a
+    diverging MICo pretraining shows first as norms in the hundreds (``benchmarks/mico_stability.py``).
     Works in ``pretrain_encoder`` (the online encoder) and in ``TD3BC.learn`` (``model.actor.features_extractor``,
     whatever extractor it is: for the plain normaliser these are the normalised states; for a ``BisimEncoder`` the
     representation phi, before TD3BC's ``normalize_features`` when it is on). Also evaluates once at the
-    start of training. The values are kept in ``effective_dims`` and ``effective_dims_eig`` as (step, value) lists.
+    start of training. The values are kept in ``effective_dims``, ``effective_dims_eig`` and ``feature_norms`` as
+    (step, value) lists.
 
     :param every: evaluate every ``every`` steps (gradient steps; counted by ``model.num_timesteps``)
     :param n_samples: number of dataset states in the fixed batch (all states when the dataset is smaller)
@@ -203,6 +206,7 @@ class EffectiveDimensionCallback(_PeriodicDiagnostic):
         self.delta, self.eig_threshold = delta, eig_threshold
         self.effective_dims: list[tuple[int, int]] = []
         self.effective_dims_eig: list[tuple[int, int]] = []
+        self.feature_norms: list[tuple[int, float]] = []
         self._observations: th.Tensor | None = None
 
     def _init_callback(self) -> None:
@@ -212,15 +216,19 @@ class EffectiveDimensionCallback(_PeriodicDiagnostic):
         self._observations = th.as_tensor(dataset.observations[rows], dtype=th.float32, device=_encoder_device(encoder))
 
     def evaluate(self) -> tuple[int, int]:
-        """Compute, log and store both effective dimensions now; return ``(srank, eig_count)``."""
+        """Compute, log and store both effective dimensions and the mean feature norm now; return
+        ``(srank, eig_count)``."""
         with th.no_grad():
             features = self._encoder(self._observations)
         srank = effective_dimension(features, delta=self.delta)
         eig_count = effective_dimension_eig(features, threshold=self.eig_threshold)
+        norm = float(features.norm(dim=1).mean())
         self.logger.record("bisim/effective_dim", srank)
         self.logger.record("bisim/effective_dim_eig", eig_count)
+        self.logger.record("bisim/feature_norm", norm)
         self.effective_dims.append((self.num_timesteps, srank))
         self.effective_dims_eig.append((self.num_timesteps, eig_count))
+        self.feature_norms.append((self.num_timesteps, norm))
         if self.verbose >= 1:
             print(f"Step {self.num_timesteps}: effective dimension {srank} (srank), {eig_count} (eigenvalues)")
         return srank, eig_count

@@ -352,7 +352,7 @@ def set_rng_state(state: dict[str, Any]) -> None:
 #: evaluation, whose steps are ``timesteps``)
 _HISTORY_KEYS: dict[type, tuple[str, ...]] = {
     NormalizedScoreEvalCallback: ("timesteps", "mean_rewards", "normalized_scores"),
-    EffectiveDimensionCallback: ("effective_dims", "effective_dims_eig"),
+    EffectiveDimensionCallback: ("effective_dims", "effective_dims_eig", "feature_norms"),
     BisimResidualCallback: ("residual_means", "residual_abs", "residual_positive_fracs"),
 }
 
@@ -500,7 +500,8 @@ def diagnostic_curves(callbacks: Sequence[BaseCallback]) -> dict[str, dict[str, 
     curves: dict[str, dict[str, list]] = {}
     for cb in callbacks:
         if isinstance(cb, EffectiveDimensionCallback):
-            curves.update(effective_dim=_curve(cb.effective_dims), effective_dim_eig=_curve(cb.effective_dims_eig))
+            curves.update(effective_dim=_curve(cb.effective_dims), effective_dim_eig=_curve(cb.effective_dims_eig),
+                          feature_norm=_curve(cb.feature_norms))
         elif isinstance(cb, BisimResidualCallback):
             curves.update(residual_mean=_curve(cb.residual_means), residual_abs=_curve(cb.residual_abs),
                           residual_positive_frac=_curve(cb.residual_positive_fracs))

@@ -19,8 +19,8 @@ from sb3_bisim.metrics import effective_dimension, effective_dimension_eig
 th.set_num_threads(1)
 
 SMALL = dict(encoder_kwargs=dict(features_dim=16, net_arch=(16, 16)), batch_size=32, device="cpu")
-KEYS = ("bisim/loss", "bisim/effective_dim", "bisim/effective_dim_eig", "bisim/residual_mean", "bisim/residual_abs",
-        "bisim/residual_positive_frac")
+KEYS = ("bisim/loss", "bisim/effective_dim", "bisim/effective_dim_eig", "bisim/feature_norm", "bisim/residual_mean",
+        "bisim/residual_abs", "bisim/residual_positive_frac")
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +70,9 @@ def test_effective_dimension_is_measured_on_a_fixed_batch_of_encoder_features(ho
     assert callback.effective_dims[-1] == (5, effective_dimension(features, delta=0.01))
     assert callback.effective_dims_eig[-1] == (5, effective_dimension_eig(features, threshold=1e-3))
     assert 1 <= callback.effective_dims[-1][1] <= 16
+    # the mean L2 norm of the same features, by hand
+    norm = sum(float(np.sqrt((row.double() ** 2).sum())) for row in features) / len(features)
+    assert callback.feature_norms[-1][0] == 5 and callback.feature_norms[-1][1] == pytest.approx(norm, rel=1e-5)
 
 
 def test_residual_is_target_minus_prediction_on_the_fixed_batch(hopper_data):
