@@ -375,6 +375,20 @@ CLAIMS: tuple[tuple[str, str, str, str, str], ...] = (
 #: the margin, in normalised points, of the "equal" (both bounds within it) and "not_below" (lower bound above
 #: minus it) claims: a difference smaller than this is not one the sweep's seeds could tell apart from noise
 EQUAL_TOLERANCE = 5.0
+#: Student's t 97.5% quantiles for 1 to 30 degrees of freedom (the half-width of a 95% interval in standard errors)
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def t_quantile_975(df: int) -> float:
+    """Student's t 97.5% quantile with ``df`` degrees of freedom: the table for ``df <= 30``, above it the
+    Cornish-Fisher expansion around the normal quantile 1.96 (within 1e-3 there)."""
+    if df < 1:
+        raise ValueError(f"df: expected at least 1 degree of freedom, got {df}")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959964
+    return z + (z ** 3 + z) / (4 * df) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * df ** 2)
 
 
 def final_score(record: dict[str, Any]) -> float | None:
@@ -404,9 +418,10 @@ def paired_differences(records: list[dict[str, Any]], a: str, b: str, dataset: s
 
 
 def claim_verdict(differences: list[float], kind: str) -> tuple[float, float, str]:
-    """Mean difference, its standard error and a verdict from the interval mean +- 2 SE (about 95%).
+    """Mean difference, its standard error and a verdict from the 95% t interval of the mean.
 
-    With ``lo, hi = mean -+ 2 SE`` and the margin ``m`` (:data:`EQUAL_TOLERANCE`):
+    With ``lo, hi = mean -+ t SE``, ``t`` Student's 97.5% quantile with ``n - 1`` degrees of freedom for ``n`` pairs
+    (12.7 at 2 pairs, 4.3 at 3, 2.6 at 6, 2.1 at 20), and the margin ``m`` (:data:`EQUAL_TOLERANCE`):
 
     - ``greater`` (a above b): supported when ``lo > 0``, contradicted when ``hi < 0``;
     - ``not_below`` (a at or above b, a non-inferiority claim): contradicted when ``hi < 0`` (a significantly
@@ -428,7 +443,8 @@ def claim_verdict(differences: list[float], kind: str) -> tuple[float, float, st
         mean = float(differences[0]) if differences else math.nan
         return mean, math.nan, "too few runs"
     mean, se = mean_and_standard_error(differences)
-    lo, hi, margin = mean - 2 * se, mean + 2 * se, EQUAL_TOLERANCE
+    half_width = t_quantile_975(len(differences) - 1) * se
+    lo, hi, margin = mean - half_width, mean + half_width, EQUAL_TOLERANCE
     if kind == "greater":
         verdict = "supported" if lo > 0 else "contradicted" if hi < 0 else "not resolved"
     elif kind == "not_below":
@@ -450,7 +466,9 @@ def claims_markdown(records: list[dict[str, Any]]) -> list[str]:
     """The section that sets the sweep's numbers against the paper's claims, overall."""
     lines = ["## The paper's claims against these runs", "",
              "Paired differences of the final score, a - b, over the (dataset, seed) pairs where both finished; "
-             "mean ± standard error. Rule, on the interval mean ± 2 SE: *greater* is supported when the interval is "
+             "mean ± standard error. Rule, on the 95% interval mean ± t SE (t: Student's 97.5% quantile with n - 1 "
+             "degrees of freedom for n pairs: 12.7 at 2 pairs, 4.3 at 3, 2.6 at 6): *greater* is supported when the "
+             "interval is "
              "above 0 and contradicted when it is below 0; *at or above* is contradicted when it is below 0 and "
              f"supported when it is above -{EQUAL_TOLERANCE:g} points (a larger loss ruled out); *equal* is supported "
              f"when it lies within ±{EQUAL_TOLERANCE:g} points and contradicted when it lies wholly outside; otherwise "

@@ -257,6 +257,14 @@ def test_report_standard_error_over_unequal_seed_counts(tmp_path: pathlib.Path) 
     assert "30.0 ± 15.3 (3)" in report.markdown(records, "p", report.compute_statistics(records, reps=REPS))
 
 
+def test_the_intervals_t_quantile_is_students() -> None:
+    stats = pytest.importorskip("scipy.stats")
+    for df in range(1, 201):
+        assert report.t_quantile_975(df) == pytest.approx(stats.t.ppf(0.975, df), abs=1e-3), df
+    with pytest.raises(ValueError, match="df"):
+        report.t_quantile_975(0)
+
+
 def test_claims_use_paired_differences_and_the_stated_rule() -> None:
     def rec(dataset: str, variant: str, seed: int, score: float) -> dict:
         return {"dataset": dataset, "variant": variant, "seed": seed, "final_normalized_score": score}
@@ -277,7 +285,7 @@ def test_claims_use_paired_differences_and_the_stated_rule() -> None:
     assert report.claim_verdict([1.0, -1.0, 0.5], "equal")[2] == "supported"
     assert report.claim_verdict([20.0, 21.0, 22.0], "equal")[2] == "contradicted"
     assert report.claim_verdict([3.0], "equal")[2] == "too few runs"
-    # on the interval mean +- 2 SE: a noisy difference near 0 resolves neither "at or above" nor "equal" ...
+    # on the 95% t interval: a noisy difference near 0 resolves neither "at or above" nor "equal" ...
     noisy = [-20.0, 15.0, -10.0, 5.0]  # mean -2.5, SE 7.8
     assert report.claim_verdict(noisy, "not_below")[2] == "not resolved"
     assert report.claim_verdict(noisy, "equal")[2] == "not resolved"
@@ -285,7 +293,10 @@ def test_claims_use_paired_differences_and_the_stated_rule() -> None:
     assert report.claim_verdict([-3.0, -3.5, -4.0], "equal")[2] == "supported"
     assert report.claim_verdict([-3.0, -3.5, -4.0], "not_below")[2] == "contradicted"  # significantly below
     assert report.claim_verdict([-1.0, 2.0, -3.0, 0.5], "not_below")[2] == "supported"
-    assert report.claim_verdict([4.0, 6.0, 8.0], "equal")[2] == "not resolved"  # interval [2.4, 9.6] straddles 5
+    assert report.claim_verdict([4.0, 6.0, 8.0], "equal")[2] == "not resolved"  # interval [1.0, 11.0] straddles 5
+    # two pairs: 12 +- 2 SE would clear 0, Student's 12.7 SE does not; ten pairs of the same spread do
+    assert report.claim_verdict([10.0, 14.0], "greater")[2] == "not resolved"
+    assert report.claim_verdict([10.0, 14.0] * 5, "greater")[2] == "supported"
     with pytest.raises(ValueError, match="kind: expected"):
         report.claim_verdict([1.0, 2.0], "bigger")
     text = "\n".join(report.claims_markdown(records))
