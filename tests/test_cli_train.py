@@ -187,6 +187,8 @@ def _bad_inputs(data_file: Path, model_run: Path, tmp: Path) -> list[tuple[list[
         (["pretrain", data, "--objective", "dbc"], "--objective"),
         (["pretrain", data, "--checkpoint-freq", "-1", "--out", str(tmp / "h")], "--checkpoint-freq"),
         (["pretrain", data, "--objective", "curl", "--expectile", "0.6", "--out", str(tmp / "i")], "expectile"),
+        (["pretrain", data, "--objective", "mico", "--dynamics-target", "mean", "--out", str(tmp / "k")],
+         "latent_dynamics"),
         (["train", data, "--encoder", str(tmp / "missing.pt"), "--out", str(tmp / "d")], "missing.pt"),
         (["train", data, "--encoder", str(garbage), "--out", str(tmp / "e")], "garbage.zip"),
         (["train", data, "--env", "NoSuchEnv-v0", "--out", str(tmp / "f")], "NoSuchEnv-v0"),
