@@ -23,7 +23,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch as th
 
-from sb3_bisim.cli import dataset_summary
 from sb3_bisim.data.generate import make_dataset
 from sb3_bisim.data.loading import load_dataset
 from sb3_bisim.data.registry import DATASETS, available, policy_dir
@@ -83,7 +82,7 @@ def build_table(size: int, ids: list[str] | None = None) -> str:
             path = make_dataset(dataset_id, size=n, out=pathlib.Path(tmp) / f"{dataset_id}.hdf5", progress_bar=False)
             elapsed = time.time() - t0
             data = load_dataset(path)
-            s = dataset_summary(data)
+            s = data.summary()
             rows.append(f"| {dataset_id} | {s['transitions']:,} | {s['episodes']:,} | {s['mean_return']:.1f} | "
                         f"{s['normalized_score']:.1f} | {_policy_score(data.metadata)} | {d4rl_n} | {d4rl_score} |")
             print(rows[-1], f"({s['transitions'] / elapsed:.0f} transitions/s incl. writing)", flush=True)

@@ -59,6 +59,9 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
+import h5py
+import numpy as np
+
 from sb3_bisim.data.envs import ENV_TABLE
 from sb3_bisim.data.generate import default_output, make_dataset
 from sb3_bisim.data.pixels import default_pixel_output
@@ -502,6 +505,33 @@ def run_cell(cell: Cell, d3rlpy_python: str | None = None, write: bool = True, r
         claim_path(cell).unlink(missing_ok=True)
 
 
+def dataset_digest(path: str | os.PathLike, rows: int = 65536) -> str:
+    """SHA-256 of a dataset file's contents: for HDF5 that of its arrays (every dataset in the file, sorted by name;
+    the same figure as :func:`sb3_bisim.data.generate.arrays_hash`, read ``rows`` rows at a time, so a pixel file
+    need not fit in memory; not the attributes or the file's layout, which h5py may write differently), else that of
+    the file's bytes. A cell records it, so a cell run on a regenerated file can be told from one on other bytes."""
+    path = pathlib.Path(path)
+    digest = hashlib.sha256()
+    if path.suffix in (".hdf5", ".h5"):
+        with h5py.File(path, "r") as f:
+            names: list[str] = []
+            f.visititems(lambda name, item: names.append(name) if isinstance(item, h5py.Dataset) else None)
+            for name in sorted(names):
+                data = f[name]
+                digest.update(name.encode())
+                digest.update(str(data.dtype).encode() + str(data.shape).encode())
+                if data.shape == ():
+                    digest.update(np.ascontiguousarray(data[()]).tobytes())
+                    continue
+                for start in range(0, data.shape[0], rows):
+                    digest.update(np.ascontiguousarray(data[start:start + rows]).tobytes())
+        return digest.hexdigest()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def _cpu_seconds() -> float:
     """CPU seconds of this process and its waited-for children (the d3rlpy runner) so far."""
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -534,6 +564,7 @@ def _run_cell(cell: Cell, name: str, d3rlpy_python: str | None, write: bool) -> 
         "cpu_time_s": _cpu_seconds() - cpu_start,
         "settings": {"protocol": dataclasses.asdict(cell.protocol), "protocol_description": cell.protocol.describe(),
                      "variant": VARIANTS[cell.variant].as_dict(), "dataset_path": cell.dataset_path,
+                     "dataset_sha256": dataset_digest(cell.dataset_path),
                      "td3bc": {"alpha": 2.5, "batch_size": 256, "learning_rate": 3e-4, "net_arch": [256, 256],
                                "gamma": 0.99, "tau": 0.005, "policy_delay": 2, "observation_eps": 1e-3}},
         "versions": package_versions(),

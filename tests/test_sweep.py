@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -60,6 +61,7 @@ def test_tiny_sweep_writes_one_file_per_cell(tiny_sweep: tuple[pathlib.Path, dic
         assert record["versions"]["stable_baselines3"]
         assert record["cpu"] == sweep.cpu_model() != ""  # where it ran: rounding differs between CPUs
         assert record["cpu_time_s"] > 0
+        assert record["settings"]["dataset_sha256"] == sweep.dataset_digest(record["settings"]["dataset_path"])
         if record["variant"] == "simsr_rs_ebs":  # pretraining curves: start, 25, 50
             assert record["effective_dim"]["steps"] == [0, 25, 50]
             assert len(record["residual_mean"]["values"]) == 3
@@ -71,6 +73,32 @@ def test_tiny_sweep_writes_one_file_per_cell(tiny_sweep: tuple[pathlib.Path, dic
             assert "effective_dim" not in record
             assert record["wall_time_s"] == pytest.approx(record["td3bc_wall_time_s"])
     assert not list((root / "results").rglob("*.tmp"))  # atomic writes leave no temporary files
+
+
+def test_dataset_digest_is_the_arrays_hash_and_sees_one_changed_reward(tmp_path: pathlib.Path) -> None:
+    import h5py
+
+    from sb3_bisim.data.generate import arrays_hash
+
+    rng = np.random.default_rng(0)
+    arrays = {"observations": rng.normal(size=(10, 3)).astype(np.float32), "rewards": rng.normal(size=10),
+              "infos/qpos": rng.normal(size=(10, 2)), "terminals": np.zeros(10, bool)}
+    path = tmp_path / "d.hdf5"
+    with h5py.File(path, "w") as f:
+        for name, array in arrays.items():
+            f.create_dataset(name, data=array)
+        f.attrs["env"] = "Hopper-v5"
+    digest = sweep.dataset_digest(path, rows=3)  # chunked reads give the whole arrays' hash
+    assert digest == arrays_hash(arrays) == sweep.dataset_digest(path)
+    with h5py.File(path, "a") as f:
+        f.attrs["written_at"] = "later"  # attributes do not count
+    assert sweep.dataset_digest(path) == digest
+    with h5py.File(path, "a") as f:
+        f["rewards"][7] += 1e-6
+    assert sweep.dataset_digest(path) != digest
+    other = tmp_path / "d.npz"
+    np.savez(other, **{k.replace("/", "_"): v for k, v in arrays.items()})
+    assert sweep.dataset_digest(other) == hashlib.sha256(other.read_bytes()).hexdigest()
 
 
 def test_rerun_skips_finished_cells_and_reruns_a_missing_one(tiny_sweep: tuple[pathlib.Path, dict],

@@ -1,0 +1,154 @@
+#!/usr/bin/env bash
+# The long sweeps (paper12, ablations, representations, normalized) in the background on one machine, resumable
+# across sessions: a session's processes end with it, and a new session may start on a bare machine.
+#
+#   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; ~5 min when bare)
+#   bash benchmarks/background.sh start [WORKERS]  # WORKERS (default 2) sweep workers + the commit loop, detached
+#   bash benchmarks/background.sh stop             # end them (a running cell resumes from its checkpoint next time)
+#   bash benchmarks/background.sh pause|resume     # SIGSTOP / SIGCONT the workers (for a benchmark on quiet cores)
+#   bash benchmarks/background.sh status           # processes, the last finished cells, counts per protocol
+#
+# Each worker runs from its own git worktree of main's HEAD at start (so edits to main mid-session do not change the
+# code a cell runs), at nice 19 with one torch thread, and writes its cells into main's benchmarks/results/sweep. The
+# workers go through the same queue in different orders; a cell claimed by one is skipped by the other
+# (benchmarks/sweep.py's claim files), so they split the work. Every 30 minutes the commit loop copies the cells one
+# protocol can take from another (--reuse-only), regenerates the reports without plots and commits the finished
+# cells by pathspec under the lock /tmp/git.lock (take the same lock for a commit of your own while it runs).
+# Datasets are generated on first use into $SB3_BISIM_DATA (default ~/.sb3_bisim/datasets) with mujoco 4.0.1, the
+# version the committed cells record, so a regenerated file has the bytes the earlier cells trained on.
+set -euo pipefail
+MAIN="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+WORK="${SWEEP_WORK:-$(dirname "$MAIN")}"
+VENV="$WORK/sweepvenv"
+D3RLPY="$WORK/d3rlpyvenv"
+LOGS="$WORK/sweep-logs"
+OUT="$MAIN/benchmarks/results/sweep"
+MUJOCO_VERSION="4.0.1"
+PY="$VENV/bin/python"
+OWN_REPR="curl,driml,homer,inverse,simsr_full,mico_dyn,mico_dyn_mean"
+OWN_NORM="mico_norm,mico_ebs_norm,simsr_rs_ebs_norm"
+# one sweep per line: protocol and, where the protocol's td3bc/simsr_rs_ebs cells come from another's, the variants
+QUEUE_1=("paper12" "ablations" "representations $OWN_REPR" "normalized $OWN_NORM")
+QUEUE_2=("representations $OWN_REPR" "paper12" "ablations" "normalized $OWN_NORM")
+
+setup() {
+  mkdir -p "$LOGS"
+  if [ ! -x "$PY" ]; then python3 -m venv "$VENV"; fi
+  "$PY" -m pip install --quiet torch==2.13.0
+  # the package's dependencies (its code comes from the worktrees, by PYTHONPATH); mujoco pinned for the datasets
+  "$PY" -m pip install --quiet -e "$MAIN[plots]" "mujoco==$MUJOCO_VERSION"
+  bash "$MAIN/benchmarks/setup_d3rlpy.sh" "$D3RLPY"
+  for k in 1 2; do
+    if [ ! -d "$WORK/sweep-wt$k" ]; then git -C "$MAIN" worktree add --quiet --detach "$WORK/sweep-wt$k" HEAD; fi
+  done
+  "$PY" -c "import mujoco, torch; print('sweep venv: mujoco', mujoco.__version__, 'torch', torch.__version__)"
+}
+
+worker() {  # worker K: its queue, one sweep after another, from its worktree at main's HEAD
+  local k="$1" wt="$WORK/sweep-wt$1" line protocol variants
+  git -C "$wt" checkout --quiet --detach "$(git -C "$MAIN" rev-parse HEAD)"
+  local -n queue="QUEUE_$k"
+  for line in "${queue[@]}"; do
+    read -r protocol variants <<<"$line"
+    echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$wt" rev-parse --short HEAD): $protocol ${variants:-}"
+    (cd "$wt" && OMP_NUM_THREADS=1 PYTHONPATH="$wt" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" \
+      ${variants:+--variants "$variants"} --out "$OUT" --nice 19 --d3rlpy-python "$D3RLPY/bin/python") || true
+  done
+  echo "=== $(date -u +%FT%TZ) worker $k: queue done"
+}
+
+counts() {  # "paper12 45/204, ..." from the cells on disk
+  (cd "$MAIN" && PYTHONPATH="$MAIN" "$PY" - "$OUT" <<'PY'
+import sys
+sys.path.insert(0, "benchmarks")
+import report
+parts = []
+for protocol in ("paper12", "ablations", "representations", "normalized"):
+    records = report.load_results(sys.argv[1], protocol)
+    planned = report.planned_cells(records) if records else None
+    total = sum(planned.values()) if planned else "?"
+    parts.append(f"{protocol} {len(records)}/{total}")
+print(", ".join(parts))
+PY
+  )
+}
+
+commit_once() {
+  cd "$MAIN"
+  for line in "representations $OWN_REPR" "normalized $OWN_NORM"; do
+    read -r protocol _ <<<"$line"
+    PYTHONPATH="$MAIN" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" --reuse-only --out "$OUT" \
+      >/dev/null 2>&1 || true
+  done
+  local protocol
+  for protocol in paper12 ablations representations normalized; do
+    if [ -d "$OUT/$protocol" ]; then
+      PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" benchmarks/report.py --protocol "$protocol" --no-plots \
+        >/dev/null 2>&1 || echo "report $protocol failed"
+    fi
+  done
+  local paths=(benchmarks/results/sweep benchmarks/results/paper12 benchmarks/results/ablations
+               benchmarks/results/representations benchmarks/results/normalized)
+  local existing=() p
+  for p in "${paths[@]}"; do [ -e "$p" ] && existing+=("$p"); done
+  (
+    flock 9
+    git add -- "${existing[@]}"
+    if ! git diff --cached --quiet -- "${existing[@]}"; then
+      git commit --quiet -m "sweeps: $(counts) cells in; reports regenerated" -- "${existing[@]}"
+      echo "$(date -u +%FT%TZ) committed $(git rev-parse --short HEAD)"
+    fi
+  ) 9>/tmp/git.lock
+}
+
+commit_loop() {
+  while true; do
+    sleep 1800
+    commit_once || echo "$(date -u +%FT%TZ) commit failed"
+  done
+}
+
+pids() { pgrep -f "benchmarks/background.sh (worker|commit_loop)" || true; }
+
+start() {
+  local workers="${1:-2}" k
+  [ -x "$PY" ] || { echo "no $PY: run 'bash benchmarks/background.sh setup' first" >&2; exit 2; }
+  if [ -n "$(pids)" ]; then echo "already running: $(pids | tr '\n' ' ')" >&2; exit 2; fi
+  mkdir -p "$LOGS"
+  for k in $(seq 1 "$workers"); do
+    setsid nohup bash "$MAIN/benchmarks/background.sh" worker "$k" >>"$LOGS/worker$k.log" 2>&1 </dev/null &
+  done
+  setsid nohup bash "$MAIN/benchmarks/background.sh" commit_loop >>"$LOGS/commit.log" 2>&1 </dev/null &
+  echo "started $workers worker(s) and the commit loop; logs in $LOGS"
+}
+
+stop() {
+  local p
+  for p in $(pids); do kill -- "-$p" 2>/dev/null || kill "$p" 2>/dev/null || true; done
+  signal_workers CONT  # a paused worker would not act on the TERM the sweep's end sends it
+  pkill -f "benchmarks/sweep.py" 2>/dev/null || true
+}
+
+# the cells run in spawned worker processes (their own sessions, see sweep.lower_priority) and d3rlpy's in a child
+signal_workers() { pkill "-$1" -f "benchmarks/sweep.py|multiprocessing.spawn|d3rlpy_runner.py" || true; }
+
+status() {
+  echo "processes:"; pgrep -af "background.sh|benchmarks/sweep.py" | grep -v pgrep || echo "  none"
+  echo "last finished cells:"; grep -h "final normalised score" "$LOGS"/worker*.log 2>/dev/null | tail -5 || true
+  echo "cells: $(counts)"
+}
+
+cmd="${1:-status}"
+shift || true
+case "$cmd" in
+  setup) setup ;;
+  start) start "$@" ;;
+  stop) stop ;;
+  pause) signal_workers STOP ;;
+  resume) signal_workers CONT ;;
+  status) status ;;
+  worker) worker "$@" ;;
+  commit_loop) commit_loop ;;
+  commit) commit_once ;;
+  *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, commit)" >&2; exit 2 ;;
+esac

@@ -1,0 +1,75 @@
+"""The scripts outside the package (benchmarks/, tools/) import only names the package and each other still define.
+
+A rename in the package broke ``benchmarks/dataset_table.py`` unnoticed (it imported ``sb3_bisim.cli.dataset_summary``
+after that became ``OfflineDataset.summary``): no test ran the script. Running each script's ``--help`` costs seconds
+a script; this reads their imports instead and looks each name up.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT_DIRS = ("benchmarks", "tools")
+SCRIPTS = sorted(p for d in SCRIPT_DIRS for p in (ROOT / d).glob("*.py"))
+
+
+def _top_level_names(path: Path) -> set[str]:
+    """Names a script module defines or imports at its top level (what ``from script import name`` can take)."""
+    names: set[str] = set()
+    for node in ast.parse(path.read_text(), str(path)).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            names |= {n.id for t in targets for n in ast.walk(t) if isinstance(n, ast.Name)}
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names |= {(a.asname or a.name).split(".")[0] for a in node.names}
+    return names
+
+
+def missing_imports(path: Path) -> list[str]:
+    """``module.name`` for each name ``path`` imports (anywhere in it) from sb3_bisim or a sibling script that is
+    not there."""
+    siblings = {p.stem: p for p in path.parent.glob("*.py")}
+    missing = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            root = node.module.split(".")[0]
+            if root == "sb3_bisim":
+                module = importlib.import_module(node.module)
+                missing += [f"{node.module}.{a.name}" for a in node.names
+                            if a.name != "*" and not hasattr(module, a.name)
+                            and importlib.util.find_spec(f"{node.module}.{a.name}") is None]
+            elif node.module in siblings:
+                defined = _top_level_names(siblings[node.module])
+                missing += [f"{node.module}.{a.name}" for a in node.names if a.name not in defined]
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == "sb3_bisim" and importlib.util.find_spec(alias.name) is None:
+                    missing.append(alias.name)
+    return missing
+
+
+def test_there_are_scripts_to_check() -> None:
+    assert {"sweep.py", "report.py", "dataset_table.py", "train_behaviour.py"} <= {p.name for p in SCRIPTS}
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_script_imports_exist(script: Path) -> None:
+    assert missing_imports(script) == []
+
+
+def test_the_check_sees_a_missing_name(tmp_path: Path) -> None:
+    (tmp_path / "helper.py").write_text("X = 1\ndef f():\n    pass\n")
+    script = tmp_path / "script.py"
+    script.write_text("from sb3_bisim.cli import dataset_summary\nfrom sb3_bisim import TD3BC\n"
+                      "from helper import X, f, g\nimport sb3_bisim.nonexistent\n"
+                      "def main():\n    from sb3_bisim.bisim import not_a_loss\n")
+    assert sorted(missing_imports(script)) == ["helper.g", "sb3_bisim.bisim.not_a_loss", "sb3_bisim.cli.dataset_summary",
+                                               "sb3_bisim.nonexistent"]
