@@ -417,6 +417,31 @@ def paired_differences(records: list[dict[str, Any]], a: str, b: str, dataset: s
     return [scores[(d, a, s)] - scores[(d, b, s)] for (d, v, s) in sorted(scores) if v == a and (d, b, s) in scores]
 
 
+def dataset_mean_differences(records: list[dict[str, Any]], a: str, b: str,
+                             value: Callable[[dict[str, Any]], float | None] = final_score) -> list[float]:
+    """Per dataset, the mean of the paired differences ``value(a) - value(b)`` over its seeds (datasets where both
+    variants finished a seed): one value a dataset, for an interval that treats the dataset as the unit."""
+    per_dataset = [paired_differences(records, a, b, dataset, value) for dataset in sorted({r["dataset"] for r in records})]
+    return [float(np.mean(d)) for d in per_dataset if d]
+
+
+def across_datasets(records: list[dict[str, Any]], a: str, b: str, kind: str,
+                    value: Callable[[dict[str, Any]], float | None] = final_score) -> str:
+    """The claim's figure with the dataset as the unit: the mean of the per-dataset mean differences, its 95% t
+    interval over the ``k`` datasets (``k - 1`` degrees of freedom) and the mark the rule of :func:`claim_verdict`
+    gives it (✓ supported, ✗ contradicted, ? not resolved). The pairs' interval treats each (dataset, seed) pair as
+    an independent draw, though seeds of one dataset share it; this one asks whether the difference holds from dataset
+    to dataset, on fewer degrees of freedom, and can come out wider or narrower. With one seed a dataset the two are
+    the same."""
+    means = dataset_mean_differences(records, a, b, value)
+    if len(means) < 2:
+        return "-"
+    mean, se, verdict = claim_verdict(means, kind)
+    half = t_quantile_975(len(means) - 1) * se
+    sign = {"supported": "✓", "contradicted": "✗"}.get(verdict, "?")
+    return f"{mean:+.1f} [{mean - half:+.1f}, {mean + half:+.1f}] ({len(means)}) {sign}"
+
+
 def claim_verdict(differences: list[float], kind: str) -> tuple[float, float, str]:
     """Mean difference, its standard error and a verdict from the 95% t interval of the mean.
 
@@ -455,11 +480,12 @@ def claim_verdict(differences: list[float], kind: str) -> tuple[float, float, st
     return mean, se, verdict
 
 
-def _claim_row(claim: str, a: str, b: str, differences: list[float], kind: str, where: str) -> str:
+def _claim_row(claim: str, a: str, b: str, differences: list[float], kind: str, where: str, across: str) -> str:
     mean, se, verdict = claim_verdict(differences, kind)
     wins = sum(d > 0 for d in differences)
     spread = f"{mean:+.1f} ± {se:.1f}" if not math.isnan(se) else f"{mean:+.1f}"
-    return f"| {claim} | {where} | {a} - {b} | {spread} | {len(differences)} | {wins}/{len(differences)} | {verdict} |"
+    return (f"| {claim} | {where} | {a} - {b} | {spread} | {len(differences)} | {wins}/{len(differences)} | {verdict} "
+            f"| {across} |")
 
 
 def claims_markdown(records: list[dict[str, Any]]) -> list[str]:
@@ -472,16 +498,24 @@ def claims_markdown(records: list[dict[str, Any]]) -> list[str]:
              "above 0 and contradicted when it is below 0; *at or above* is contradicted when it is below 0 and "
              f"supported when it is above -{EQUAL_TOLERANCE:g} points (a larger loss ruled out); *equal* is supported "
              f"when it lies within ±{EQUAL_TOLERANCE:g} points and contradicted when it lies wholly outside; otherwise "
-             "not resolved. A short protocol with few seeds is weak evidence either way.", "",
-             "| claim | paper | a - b | difference | pairs | a > b in | verdict |", "|---|---|---|---|---|---|---|"]
+             "not resolved. A short protocol with few seeds is weak evidence either way.",
+             "*Across datasets* applies the same rule with the dataset as the unit: the mean over datasets of each "
+             "dataset's mean difference, its 95% t interval over the k datasets (k - 1 degrees of freedom) and the "
+             "mark (✓ supported, ✗ contradicted, ? not resolved). The pairs' interval counts the seeds of one "
+             "dataset as independent draws; this one asks whether the difference holds from dataset to dataset, "
+             "with t's quantile for k - 1 degrees of freedom (12.7 at 2 datasets), and can disagree with the pairs' "
+             "either way (with one seed a dataset the two agree).", "",
+             "| claim | paper | a - b | difference | pairs | a > b in | verdict | across datasets |",
+             "|---|---|---|---|---|---|---|---|"]
     for claim, a, b, kind, where in CLAIMS:
         differences = paired_differences(records, a, b)
         if differences:
-            lines.append(_claim_row(claim, a, b, differences, kind, where))
+            lines.append(_claim_row(claim, a, b, differences, kind, where, across_datasets(records, a, b, kind)))
     dims = paired_differences(records, "simsr_rs", "simsr", value=final_effective_dim)
     if dims:
         lines.append(_claim_row("without RS the effective dimension drops (last pretraining value)", "simsr_rs",
-                                "simsr", dims, "greater", "Figure 1"))
+                                "simsr", dims, "greater", "Figure 1",
+                                across_datasets(records, "simsr_rs", "simsr", "greater", final_effective_dim)))
     return [*lines, ""]
 
 

@@ -265,6 +265,31 @@ def test_the_intervals_t_quantile_is_students() -> None:
         report.t_quantile_975(0)
 
 
+def test_across_datasets_takes_the_dataset_as_the_unit() -> None:
+    def rec(dataset: str, variant: str, seed: int, score: float) -> dict:
+        return {"dataset": dataset, "variant": variant, "seed": seed, "final_normalized_score": score}
+
+    # differences a - b: dataset x 10, 11, 12; y 1, 2, 3; z 19, 20, 21 (means 11, 2, 20)
+    differences = {"x-v5": [10, 11, 12], "y-v5": [1, 2, 3], "z-v5": [19, 20, 21]}
+    records = [r for dataset, ds in differences.items() for seed, d in enumerate(ds)
+               for r in (rec(dataset, "simsr_rs_ebs", seed, 50.0 + d), rec(dataset, "simsr_rs", seed, 50.0))]
+    assert report.dataset_mean_differences(records, "simsr_rs_ebs", "simsr_rs") == [11.0, 2.0, 20.0]
+    # by hand: the 9 pairs have sd sqrt(492 / 8), so 11 +- t(8) sd / 3 = [4.97, 17.03]: supported; the 3 dataset
+    # means 11, 2, 20 have sd 9, so 11 +- t(2) 9 / sqrt(3) = 11 +- 4.303 * 5.196 = [-11.4, +33.4]: not resolved
+    pairs = report.paired_differences(records, "simsr_rs_ebs", "simsr_rs")
+    assert report.claim_verdict(pairs, "greater")[2] == "supported"
+    assert report.across_datasets(records, "simsr_rs_ebs", "simsr_rs", "greater") == "+11.0 [-11.4, +33.4] (3) ?"
+    text = "\n".join(report.claims_markdown(records))
+    assert "| 9 | 9/9 | supported | +11.0 [-11.4, +33.4] (3) ? |" in text
+    # one seed a dataset: the two intervals are the same figures
+    single = [r for r in records if r["seed"] == 0]
+    mean, se, _ = report.claim_verdict(report.paired_differences(single, "simsr_rs_ebs", "simsr_rs"), "greater")
+    half = report.t_quantile_975(2) * se
+    assert report.across_datasets(single, "simsr_rs_ebs", "simsr_rs", "greater") == \
+        f"{mean:+.1f} [{mean - half:+.1f}, {mean + half:+.1f}] (3) ?"
+    assert report.across_datasets(single[:2], "simsr_rs_ebs", "simsr_rs", "greater") == "-"  # one dataset
+
+
 def test_claims_use_paired_differences_and_the_stated_rule() -> None:
     def rec(dataset: str, variant: str, seed: int, score: float) -> dict:
         return {"dataset": dataset, "variant": variant, "seed": seed, "final_normalized_score": score}
