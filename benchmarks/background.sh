@@ -62,12 +62,12 @@ counts() {  # "paper12 45/204, ..." from the cells on disk
 import sys
 sys.path.insert(0, "benchmarks")
 import report
+import sweep
 parts = []
-for protocol in ("paper12", "ablations", "representations", "normalized"):
-    records = report.load_results(sys.argv[1], protocol)
-    planned = report.planned_cells(records) if records else None
-    total = sum(planned.values()) if planned else "?"
-    parts.append(f"{protocol} {len(records)}/{total}")
+for name in ("paper12", "ablations", "representations", "normalized"):
+    protocol = sweep.PROTOCOLS[name]
+    total = len(protocol.seeds) * sum(len(protocol.variants_of(d)) for d in protocol.datasets)
+    parts.append(f"{name} {len(report.load_results(sys.argv[1], name))}/{total}")
 print(", ".join(parts))
 PY
   )
