@@ -87,7 +87,8 @@ def add_frame_stack_option(p: argparse.ArgumentParser) -> None:
 
 def add(sub: Any) -> None:
     """Register ``pretrain`` on the ``sb3-bisim`` subparsers ``sub``."""
-    p = sub.add_parser("pretrain", help="pretrain a bisimulation encoder (SimSR / MICo, EBS, RS) on a dataset",
+    p = sub.add_parser("pretrain", help="pretrain an encoder on a dataset: bisimulation (SimSR / MICo, EBS, RS) "
+                                        "or a baseline (CURL, DRIML, HOMER, inverse)",
                        description="Pretrain a BisimEncoder (a PixelBisimEncoder on an image dataset) on an offline "
                                    "dataset (the paper's Algorithms 1-2, or a baseline objective) and save it "
                                    "to OUT/encoder.pt, with SB3's csv and tensorboard logs (bisim/loss, "
