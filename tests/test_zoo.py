@@ -16,7 +16,7 @@ from sb3_bisim import TD3BC, zoo
 from sb3_bisim.bisim.pretrain import pretrain_encoder
 from sb3_bisim.data import save_dataset
 from sb3_bisim.extractors import BisimEncoder
-from sb3_bisim.variants import get_variant
+from sb3_bisim.variants import REPRESENTATION_BASELINES, get_variant
 
 yaml = pytest.importorskip("yaml")
 
@@ -33,6 +33,8 @@ VARIANTS = {
     "td3bc_mico_ebs.yml": ("mico", 0.7, None, 1.0),
     "td3bc_mico_ebs_norm.yml": ("mico", 0.7, None, 1.0),  # TD3BC on the normalised features (not the paper's)
 }
+#: the representation baselines' files and SimSR / MICo with latent dynamics (sb3_bisim.variants.REPRESENTATION_BASELINES)
+BASELINES = tuple(f"td3bc_{name}.yml" for name in REPRESENTATION_BASELINES)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,8 @@ def tiny_dataset(tmp_path_factory):
 
 
 def test_zoo_configs_are_the_paper_variants_for_each_env():
-    assert sorted(p.name for p in CONFIGS.glob("*.yml") if p.name != "drqbc.yml") == sorted(VARIANTS)  # drqbc: pixels
+    # drqbc: pixels
+    assert sorted(p.name for p in CONFIGS.glob("*.yml") if p.name != "drqbc.yml") == sorted([*VARIANTS, *BASELINES])
     for name, variant in VARIANTS.items():
         config = yaml.safe_load((CONFIGS / name).read_text())
         assert set(config) == set(ENVS), name
@@ -65,7 +68,7 @@ def test_zoo_configs_are_the_paper_variants_for_each_env():
 
 def test_zoo_configs_agree_with_the_variant_table():
     # the YAML is the user-facing form of sb3_bisim.variants (the sweep's and the demo's table)
-    for name in VARIANTS:
+    for name in [*VARIANTS, *BASELINES]:
         variant = get_variant(Path(name).stem.removeprefix("td3bc_") or "td3bc")
         for env_id, params in yaml.safe_load((CONFIGS / name).read_text()).items():
             assert params.get("normalize_features", False) == variant.td3bc.get("normalize_features", False), name
@@ -73,15 +76,21 @@ def test_zoo_configs_agree_with_the_variant_table():
                 assert "pretrain" not in params, (name, env_id)
                 continue
             expected = dict(variant.pretrain)
-            if expected.get("reward_scale") is None:  # RS's c_r = 1 - gamma
+            if "reward_scale" in expected and expected["reward_scale"] is None:  # RS's c_r = 1 - gamma
                 expected["reward_scale"] = 1.0 - params["pretrain"]["gamma"]
             got = {key: params["pretrain"].get(key, False if key == "terminal_mask" else None) for key in expected}
             assert got == pytest.approx(expected), (name, env_id)
+            # and nothing the variant does not set but the paper's steps and optimiser settings
+            extra = set(params["pretrain"]) - set(expected)
+            assert extra <= {"steps", "batch_size", "learning_rate", "gamma", "target_update", "reward_scale"}, name
+            assert (params["pretrain"]["steps"], params["pretrain"]["batch_size"]) == (100_000, 256), name
+            assert params["dataset"] == f"{env_id.split('-')[0].lower()}-medium-v5" and params["n_timesteps"] == 1e6
             assert params.get("reward_scaling") == variant.td3bc.get("reward_scaling"), (name, env_id)
 
 
 def test_zoo_configs_are_package_data_and_linked_from_the_top_level():
-    assert zoo.CONFIG_DIR == CONFIGS and zoo.config_names() == sorted([*(Path(name).stem for name in VARIANTS), "drqbc"])
+    assert zoo.CONFIG_DIR == CONFIGS
+    assert zoo.config_names() == sorted([*(Path(name).stem for name in [*VARIANTS, *BASELINES]), "drqbc"])
     link = REPO / "zoo_configs"
     # a relative symlink (git stores it), so `--conf-file zoo_configs/NAME.yml` keeps working in a checkout
     assert link.is_symlink() and not Path(os.readlink(link)).is_absolute()
@@ -151,6 +160,25 @@ def test_every_zoo_config_builds_and_trains_td3bc_on_hopper(name, tiny_dataset):
         assert encoder.metadata["expectile"] == variant[1]
         assert encoder.metadata["reward_scaling"] == variant[2]
         assert encoder.metadata["reward_scale"] == pytest.approx(variant[3])
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_every_baseline_config_pretrains_its_objective_and_trains_td3bc_on_hopper(name, tiny_dataset):
+    dataset, _ = tiny_dataset
+    params = dict(yaml.safe_load((CONFIGS / name).read_text())["Hopper-v5"])
+    del params["n_timesteps"], params["dataset"]
+    params["policy_kwargs"] = eval(params["policy_kwargs"], {"BisimEncoder": BisimEncoder})
+    params["pretrain"] = {**params["pretrain"], "steps": 3, "batch_size": 16}
+    params["batch_size"] = 32
+    model = TD3BC(env="Hopper-v5", dataset=dataset, seed=0, **params)
+    model.learn(4)
+    encoder = model.actor.features_extractor
+    assert isinstance(encoder, BisimEncoder) and encoder.frozen and model.num_timesteps == 4
+    variant = REPRESENTATION_BASELINES[Path(name).stem.removeprefix("td3bc_")]
+    assert encoder.metadata["objective"] == variant.pretrain["objective"]
+    assert encoder.metadata.get("latent_dynamics", False) == variant.pretrain.get("latent_dynamics", False)
+    if variant.pretrain.get("latent_dynamics"):
+        assert encoder.metadata["dynamics_target"] == variant.pretrain.get("dynamics_target", "sample")
 
 
 def _tiny_config(tmp_path: Path, name: str = "td3bc_simsr_rs_ebs.yml") -> Path:

@@ -1,0 +1,74 @@
+# HOMER (Misra et al. 2020): a classifier of real vs. fake (s, a, s') transitions, s' through a 32-state
+# Gumbel-softmax bottleneck.
+# One of the paper's representation baselines (its V-D4RL table; here on states), sb3_bisim.variants.homer.
+# Zang et al., "Understanding and Addressing the Pitfalls of Bisimulation-based Representations in Offline RL",
+# NeurIPS 2023. Settings: 100k pretraining steps (frozen encoder), then 1M TD3BC gradient steps with TD3+BC's defaults.
+#
+#   python -m sb3_bisim.zoo --algo td3bc --env Hopper-v5 --conf-file td3bc_homer \
+#       -params dataset:"'path/to/hopper_medium.hdf5'" --eval-freq 10000 --eval-episodes 10
+#
+# n_timesteps counts gradient steps: the training env is never stepped (--eval-freq evaluates in a separate env).
+# dataset: a generated id (made on first use, 1M transitions: `sb3-bisim datasets make ID`), a D4RL .hdf5, a Minari
+# folder or an .npz; -params dataset:"'FILE'" overrides it. Do not add `normalize`: TD3BC normalises states with
+# the dataset's mean and std inside its policy.
+# The encoder is pretrained on the dataset at the start of learn (keyword arguments of pretrain_encoder). To use
+# an encoder file instead, drop `pretrain` and set
+#   policy_kwargs: "dict(net_arch=[256, 256], features_extractor_class=BisimEncoder,
+#                        features_extractor_kwargs=dict(pretrained='encoder.pt'))"
+
+HalfCheetah-v5:
+  dataset: halfcheetah-medium-v5
+  n_timesteps: !!float 1e6  # TD3BC gradient steps
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005  # Polyak rate of the target networks
+  alpha: 2.5  # TD3+BC: lambda = alpha / mean|Q|
+  policy_delay: 2
+  target_policy_noise: 0.2
+  target_noise_clip: 0.5
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  pretrain:
+    objective: homer  # a representation baseline: none of the bisimulation options apply
+    steps: 100000
+    batch_size: 256
+    learning_rate: !!float 3e-4
+
+Hopper-v5:
+  dataset: hopper-medium-v5
+  n_timesteps: !!float 1e6  # TD3BC gradient steps
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005  # Polyak rate of the target networks
+  alpha: 2.5  # TD3+BC: lambda = alpha / mean|Q|
+  policy_delay: 2
+  target_policy_noise: 0.2
+  target_noise_clip: 0.5
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  pretrain:
+    objective: homer  # a representation baseline: none of the bisimulation options apply
+    steps: 100000
+    batch_size: 256
+    learning_rate: !!float 3e-4
+
+Walker2d-v5:
+  dataset: walker2d-medium-v5
+  n_timesteps: !!float 1e6  # TD3BC gradient steps
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005  # Polyak rate of the target networks
+  alpha: 2.5  # TD3+BC: lambda = alpha / mean|Q|
+  policy_delay: 2
+  target_policy_noise: 0.2
+  target_noise_clip: 0.5
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  pretrain:
+    objective: homer  # a representation baseline: none of the bisimulation options apply
+    steps: 100000
+    batch_size: 256
+    learning_rate: !!float 3e-4
