@@ -36,7 +36,7 @@ setup() {
   if [ ! -x "$PY" ]; then python3 -m venv "$VENV"; fi
   "$PY" -m pip install --quiet torch==2.13.0
   # the package's dependencies (its code comes from the worktrees, by PYTHONPATH); mujoco pinned for the datasets
-  "$PY" -m pip install --quiet -e "$MAIN[plots]" "mujoco==$MUJOCO_VERSION"
+  "$PY" -m pip install --quiet -e "$MAIN[plots,report]" "mujoco==$MUJOCO_VERSION"
   bash "$MAIN/benchmarks/setup_d3rlpy.sh" "$D3RLPY"
   for k in 1 2; do
     if [ ! -d "$WORK/sweep-wt$k" ]; then git -C "$MAIN" worktree add --quiet --detach "$WORK/sweep-wt$k" HEAD; fi
