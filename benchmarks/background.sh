@@ -138,17 +138,23 @@ status() {
   echo "cells: $(counts)"
 }
 
-cmd="${1:-status}"
-shift || true
-case "$cmd" in
-  setup) setup ;;
-  start) start "$@" ;;
-  stop) stop ;;
-  pause) signal_workers STOP ;;
-  resume) signal_workers CONT ;;
-  status) status ;;
-  worker) worker "$@" ;;
-  commit_loop) commit_loop ;;
-  commit) commit_once ;;
-  *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, commit)" >&2; exit 2 ;;
-esac
+main() {
+  local cmd="${1:-status}"
+  shift || true
+  case "$cmd" in
+    setup) setup ;;
+    start) start "$@" ;;
+    stop) stop ;;
+    pause) signal_workers STOP ;;
+    resume) signal_workers CONT ;;
+    status) status ;;
+    worker) worker "$@" ;;
+    commit_loop) commit_loop ;;
+    commit) commit_once ;;
+    *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, commit)" >&2; exit 2 ;;
+  esac
+}
+
+# one line, read whole before it runs: the workers and the loop run for hours, and bash reads a script as it goes,
+# so without the exit an edit to this file (a git checkout) would have them run whatever bytes follow
+main "$@"; exit $?
