@@ -2,8 +2,9 @@
 # The long sweeps (paper12, ablations, representations, normalized) in the background on one machine, resumable
 # across sessions: a session's processes end with it, and a new session may start on a bare machine.
 #
-#   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; ~5 min when bare)
+#   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; 1.6 min when bare)
 #   bash benchmarks/background.sh start [WORKERS]  # WORKERS (default 2) sweep workers + the commit loop, detached
+#                                                  # (runs setup first where the venvs or worktrees are missing)
 #   bash benchmarks/background.sh stop             # end them (a running cell resumes from its checkpoint next time)
 #   bash benchmarks/background.sh pause|resume     # SIGSTOP / SIGCONT the workers (for a benchmark on quiet cores)
 #   bash benchmarks/background.sh status           # processes, the last finished cells, counts per protocol
@@ -112,8 +113,9 @@ pids() { pgrep -f "benchmarks/background.sh (worker|commit_loop)" || true; }
 
 start() {
   local workers="${1:-2}" k
-  [ -x "$PY" ] || { echo "no $PY: run 'bash benchmarks/background.sh setup' first" >&2; exit 2; }
   if [ -n "$(pids)" ]; then echo "already running: $(pids | tr '\n' ' ')" >&2; exit 2; fi
+  # a bare machine (a new session's): set up first
+  if [ ! -x "$PY" ] || [ ! -x "$D3RLPY/bin/python" ] || [ ! -d "$WORK/sweep-wt$workers" ]; then setup; fi
   mkdir -p "$LOGS"
   for k in $(seq 1 "$workers"); do
     setsid nohup bash "$MAIN/benchmarks/background.sh" worker "$k" >>"$LOGS/worker$k.log" 2>&1 </dev/null &
