@@ -10,6 +10,7 @@ from __future__ import annotations
 import ast
 import importlib
 import importlib.util
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -73,3 +74,18 @@ def test_the_check_sees_a_missing_name(tmp_path: Path) -> None:
                       "def main():\n    from sb3_bisim.bisim import not_a_loss\n")
     assert sorted(missing_imports(script)) == ["helper.g", "sb3_bisim.bisim.not_a_loss", "sb3_bisim.cli.dataset_summary",
                                                "sb3_bisim.nonexistent"]
+
+
+SHELL_SCRIPTS = sorted([*(ROOT / "benchmarks").glob("*.sh"), *(ROOT / ".ci").glob("*.sh"), ROOT / ".ci" / "run"])
+
+
+@pytest.mark.parametrize("script", SHELL_SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_shell_script_parses(script: Path) -> None:
+    result = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+
+
+def test_background_script_refuses_an_unknown_command_and_names_the_commands() -> None:
+    result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "bogus"], capture_output=True, text=True)
+    assert result.returncode == 2
+    assert "unknown command bogus" in result.stderr and "start [workers]" in result.stderr
