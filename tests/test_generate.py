@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import pathlib
+import platform
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 import torch as th
@@ -103,6 +105,9 @@ def test_load_dataset_makes_a_missing_id_on_first_use(monkeypatch) -> None:
     assert not cached.exists()
     data = load_dataset("hopper-medium-v5")
     assert cached.is_file() and len(data) == 120 and data.metadata["level"] == "medium"
+    # what the bytes depend on besides the inputs: the simulator's and the libraries' versions
+    assert data.metadata["versions"] == {"mujoco": mujoco.__version__, "gymnasium": gym.__version__,
+                                         "numpy": np.__version__, "torch": th.__version__, "machine": platform.machine()}
     mtime = cached.stat().st_mtime_ns
     assert len(load_dataset("hopper-medium-v5")) == 120
     assert cached.stat().st_mtime_ns == mtime  # reused, not regenerated
