@@ -230,7 +230,8 @@ class Cell:
     :param dataset_path: the dataset file (made by the sweep before any cell runs)
     :param out_root: the results root (``RESULTS`` by default)
     :param dataset_size: the transitions ``dataset_path`` was generated with (a worker that does not see the file,
-        e.g. on another Ray node, generates the same bytes from the same id, size and seed 0)
+        e.g. on another Ray node, generates it from the same id, size and seed 0: the same bytes with the same mujoco
+        release and CPU; the cell records its file's digest, ``settings.dataset_sha256``)
     """
 
     protocol: Protocol
@@ -413,7 +414,8 @@ def _run_d3rlpy(cell: Cell, python: str | os.PathLike) -> dict[str, Any]:
 
 
 def _ensure_dataset(cell: Cell) -> None:
-    """Generate the cell's dataset file where this worker does not see it (same id, size and seed: same bytes)."""
+    """Generate the cell's dataset file where this worker does not see it (same id, size and seed; the same bytes with the
+    same mujoco release and CPU)."""
     if os.path.exists(cell.dataset_path):
         return
     if cell.dataset not in DATASETS and cell.dataset not in PIXEL_DATASETS:
