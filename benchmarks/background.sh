@@ -28,9 +28,14 @@ MUJOCO_VERSION="4.0.1"
 PY="$VENV/bin/python"
 OWN_REPR="curl,driml,homer,inverse,simsr_full,mico_dyn,mico_dyn_mean"
 OWN_NORM="mico_norm,mico_ebs_norm,simsr_rs_ebs_norm"
-# one sweep per line: protocol and, where the protocol's td3bc/simsr_rs_ebs cells come from another's, the variants
-QUEUE_1=("paper12" "ablations" "representations $OWN_REPR" "normalized $OWN_NORM")
-QUEUE_2=("representations $OWN_REPR" "paper12" "ablations" "normalized $OWN_NORM")
+# representations' walker2d-medium-expert has 200k transitions (paper12's 400k), so its td3bc and simsr_rs_ebs cells
+# are not paper12's and run here; on its other three datasets they are paper12's, copied by the commit loop
+REPR_OWN_BASELINES="td3bc,simsr_rs_ebs walker2d-medium-expert-v5"
+# one sweep per line: protocol, and where only some of its cells are this queue's, the variants and datasets
+QUEUE_1=("paper12" "ablations" "representations $OWN_REPR" "representations $REPR_OWN_BASELINES"
+         "normalized $OWN_NORM")
+QUEUE_2=("representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12" "ablations"
+         "normalized $OWN_NORM")
 
 setup() {
   mkdir -p "$LOGS"
@@ -46,14 +51,15 @@ setup() {
 }
 
 worker() {  # worker K: its queue, one sweep after another, from its worktree at main's HEAD
-  local k="$1" wt="$WORK/sweep-wt$1" line protocol variants
+  local k="$1" wt="$WORK/sweep-wt$1" line protocol variants datasets
   git -C "$wt" checkout --quiet --detach "$(git -C "$MAIN" rev-parse HEAD)"
   local -n queue="QUEUE_$k"
   for line in "${queue[@]}"; do
-    read -r protocol variants <<<"$line"
-    echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$wt" rev-parse --short HEAD): $protocol ${variants:-}"
+    read -r protocol variants datasets <<<"$line"
+    echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$wt" rev-parse --short HEAD): $protocol ${variants:-} ${datasets:-}"
     (cd "$wt" && OMP_NUM_THREADS=1 PYTHONPATH="$wt" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" \
-      ${variants:+--variants "$variants"} --out "$OUT" --nice 19 --d3rlpy-python "$D3RLPY/bin/python") || true
+      ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} --out "$OUT" --nice 19 \
+      --d3rlpy-python "$D3RLPY/bin/python") || true
   done
   echo "=== $(date -u +%FT%TZ) worker $k: queue done"
 }
