@@ -4,6 +4,8 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
 ``<out>/report.md`` (default ``benchmarks/results/<protocol>/``):
 
 - how many cells are in, per variant, of the protocol's grid (it works on a partial sweep, and says so on none);
+- the datasets' cards (``<dataset>/dataset.json``: size, the data's own score, digest) and how many cells recorded
+  the same digest;
 - per dataset and variant, the mean +- standard error (``std(ddof=1) / sqrt(n)``) of the final normalised score over
   the seeds that finished;
 - per variant, the IQM over all (dataset, seed) runs with its 95% stratified bootstrap interval, the performance
@@ -129,6 +131,51 @@ def coverage_markdown(records: list[dict[str, Any]]) -> list[str]:
     for variant in variants:
         datasets = len({r["dataset"] for r in records if r["variant"] == variant})
         lines.append(f"| {variant} | {counts[variant]} | {planned.get(variant, '?')} | {datasets} |")
+    return [*lines, ""]
+
+
+def load_dataset_cards(results_root: str | os.PathLike, protocol: str) -> dict[str, dict[str, Any]]:
+    """``{dataset: card}`` from the ``<results>/<protocol>/<dataset>/dataset.json`` the sweep writes
+    (``sweep.record_dataset``); an unreadable card is left out (the section then says the dataset has none).
+    """
+    cards = {}
+    for path in sorted((pathlib.Path(results_root) / protocol).glob("*/dataset.json")):
+        try:
+            card = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+            continue
+        if isinstance(card, dict) and isinstance(card.get("dataset"), str):
+            cards[card["dataset"]] = card
+    return cards
+
+
+def datasets_markdown(records: list[dict[str, Any]], cards: dict[str, dict[str, Any]]) -> list[str]:
+    """The data the cells trained on: each dataset's card beside the digests its cells recorded."""
+    lines = ["## Datasets", "",
+             "The files the sweep trained on (`<dataset>/dataset.json`, written by `benchmarks/sweep.py` when it finds "
+             "or makes them): size, the data's own mean return as a D4RL-normalised score, and the SHA-256 of the "
+             "arrays. Each cell records the digest of the file it ran on (`settings.dataset_sha256`; cells before "
+             "2026-12-17 07:40 UTC do not).", "",
+             "| dataset | transitions | episodes | data's normalised score | sha256 | cells on these bytes | on other "
+             "bytes | not recorded |", "|---|---|---|---|---|---|---|---|"]
+    other: list[str] = []
+    for dataset in sorted({r["dataset"] for r in records} | set(cards)):
+        card = cards.get(dataset)
+        digests = [(r.get("settings") or {}).get("dataset_sha256") for r in records if r["dataset"] == dataset]
+        recorded = [d for d in digests if d]
+        if card is None:
+            lines.append(f"| {dataset} | no card | | | | | {len(recorded)} recorded | {len(digests) - len(recorded)} |")
+            continue
+        differ = [r for r in records if r["dataset"] == dataset
+                  and (r.get("settings") or {}).get("dataset_sha256") not in (None, card["sha256"])]
+        other += [f"{r['dataset']}/{r['variant']}/seed{r['seed']}" for r in differ]
+        score = card.get("normalized_score")
+        lines.append(f"| {dataset} | {card['transitions']:,} | {card['episodes']:,} | "
+                     f"{'-' if score is None else f'{score:.1f}'} | `{card['sha256'][:12]}` | "
+                     f"{len(recorded) - len(differ)} | {len(differ)} | {len(digests) - len(recorded)} |")
+    if other:
+        lines += ["", f"**{len(other)} cell(s) ran on other bytes than the dataset's file now:** " + ", ".join(other)
+                  + ". Their scores are from other data; rerun them (`sweep.py --force`) or regenerate the file."]
     return [*lines, ""]
 
 
@@ -756,20 +803,22 @@ def _header(records: list[dict[str, Any]], protocol: str) -> list[str]:
             f"    python benchmarks/report.py --protocol {protocol}", ""]
 
 
-def markdown(records: list[dict[str, Any]], protocol: str, statistics: dict[str, Any] | None = None) -> str:
+def markdown(records: list[dict[str, Any]], protocol: str, statistics: dict[str, Any] | None = None,
+             cards: dict[str, dict[str, Any]] | None = None) -> str:
     """The report's markdown.
 
     :param records: the cells' records
     :param protocol: the protocol's name
     :param statistics: :func:`compute_statistics`'s (default: computed here)
+    :param cards: the datasets' cards (:func:`load_dataset_cards`); None or empty: no datasets section
     """
     lines = _header(records, protocol)
     if not records:
         return "\n".join([*lines, f"No finished cells yet for protocol `{protocol}`: run `python benchmarks/sweep.py "
                           f"--protocol {protocol}` (it resumes cell by cell), then this report again.", ""])
     statistics = statistics or compute_statistics(records)
-    lines += ["## Cells", "", *coverage_markdown(records), "## Final normalised score per dataset", "",
-              *score_markdown(records)]
+    lines += ["## Cells", "", *coverage_markdown(records), *(datasets_markdown(records, cards) if cards else []),
+              "## Final normalised score per dataset", "", *score_markdown(records)]
     lines += statistics_markdown(statistics)
     lines += [*paper_figures_markdown(), *claims_markdown(records), *per_dataset_claims_markdown(records),
               *ablations_markdown(records)]
@@ -818,7 +867,7 @@ def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_d
         drawn.append(plot_profiles(statistics["taus"], statistics["profiles"], statistics["bands"], out))
         if statistics["improvement"]:
             drawn.append(plot_improvement(statistics["improvement"], out))
-    text = markdown(records, protocol, statistics)
+    text = markdown(records, protocol, statistics, load_dataset_cards(results_root, protocol))
     report = write_file_atomically(out / "report.md", lambda tmp: tmp.write_text(text))
     return {"report": report, "plots": drawn, "records": len(records)}
 

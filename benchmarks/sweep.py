@@ -64,6 +64,7 @@ import numpy as np
 
 from sb3_bisim.data.envs import ENV_TABLE
 from sb3_bisim.data.generate import default_output, make_dataset
+from sb3_bisim.data.loading import load_dataset
 from sb3_bisim.data.pixels import default_pixel_output
 from sb3_bisim.data.registry import DATASETS, PIXEL_DATASETS, available, retire_stale
 from sb3_bisim.errors import OutputExistsError
@@ -534,6 +535,41 @@ def dataset_digest(path: str | os.PathLike, rows: int = 65536) -> str:
     return digest.hexdigest()
 
 
+def dataset_card(dataset_id: str, path: str | os.PathLike) -> dict[str, Any]:
+    """What a protocol's cells trained on: a dataset file's size, its data's mean return and normalised score
+    (``OfflineDataset.summary``), its digest (:func:`dataset_digest`) and the versions that made it (generated
+    files record them). The report sets each cell's recorded digest against it.
+
+    :param dataset_id: the id (or file) the protocol names
+    :param path: the file the sweep found or made for it
+    """
+    data = load_dataset(path)
+    summary = data.summary()
+    return {"dataset": dataset_id, "file": pathlib.Path(path).name, "sha256": dataset_digest(path),
+            **{key: summary[key] for key in ("transitions", "episodes", "mean_return", "normalized_score")},
+            "versions": data.metadata.get("versions")}
+
+
+def record_dataset(out_root: str | os.PathLike, protocol: str, dataset_id: str, path: str | os.PathLike) -> str:
+    """Write ``<out>/<protocol>/<dataset>/dataset.json`` (:func:`dataset_card`) unless it already says the same.
+
+    :return: what happened, for the log (a changed digest names both)
+    """
+    target = pathlib.Path(out_root) / protocol / dataset_key(dataset_id) / "dataset.json"
+    card = dataset_card(dataset_id, path)
+    try:
+        old = json.loads(target.read_text())
+    except (OSError, ValueError):
+        old = None
+    if old == card:
+        return f"card {target} up to date"
+    write_json_atomically(target, card)
+    if isinstance(old, dict) and old.get("sha256") != card["sha256"]:
+        return (f"card {target} replaced: the file's digest is {card['sha256'][:12]}, the card said "
+                f"{str(old.get('sha256'))[:12]} (the report flags cells of the old bytes)")
+    return f"card {target} written"
+
+
 def _cpu_seconds() -> float:
     """CPU seconds of this process and its waited-for children (the d3rlpy runner) so far."""
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -812,10 +848,10 @@ def _reuse_same_cells(cells: Sequence[Cell], dry_run: bool,
     return same
 
 
-def _prepare_datasets(protocol: Protocol, datasets: Sequence[str], skip: str | None,
-                      say: Callable[..., None]) -> tuple[dict[str, str], dict[str, str]]:
+def _prepare_datasets(protocol: Protocol, datasets: Sequence[str], skip: str | None, say: Callable[..., None],
+                      out_root: str | os.PathLike = RESULTS) -> tuple[dict[str, str], dict[str, str]]:
     """The dataset file of each dataset (generated when missing; not looked at when ``skip`` says why), and the
-    datasets skipped with the reason."""
+    datasets skipped with the reason. Each state dataset's card (:func:`record_dataset`) is written on the way."""
     paths: dict[str, str] = {}
     skipped: dict[str, str] = {}
     for dataset_id in datasets:
@@ -823,8 +859,10 @@ def _prepare_datasets(protocol: Protocol, datasets: Sequence[str], skip: str | N
         say(f"dataset {dataset_id}: {message}")
         if path is None:
             skipped[dataset_id] = message
-        else:
-            paths[dataset_id] = path
+            continue
+        paths[dataset_id] = path
+        if not skip and dataset_id not in PIXEL_DATASETS:  # a pixel file's summary would load every frame
+            say(f"dataset {dataset_id}: {record_dataset(out_root, protocol.name, dataset_id, path)}")
     return paths, skipped
 
 
@@ -873,7 +911,7 @@ def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: S
         skipped_variants = {v: f"{python} missing: run benchmarks/setup_d3rlpy.sh"
                             for v in (chosen or protocol.all_variants()) if VARIANTS[v].backend == "d3rlpy"}
     paths, skipped_datasets = _prepare_datasets(protocol, datasets, "dry run" if dry_run else
-                                                "reuse only" if reuse_only else None, say)
+                                                "reuse only" if reuse_only else None, say, out_root)
     for variant, why in skipped_variants.items():
         say(f"variant {variant}: skipped ({why})")
     cells = [c for c in plan(protocol, datasets, chosen, seeds, paths, out_root) if c.variant not in skipped_variants]

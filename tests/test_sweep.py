@@ -101,6 +101,56 @@ def test_dataset_digest_is_the_arrays_hash_and_sees_one_changed_reward(tmp_path:
     assert sweep.dataset_digest(other) == hashlib.sha256(other.read_bytes()).hexdigest()
 
 
+def test_the_sweep_cards_its_dataset_and_the_report_checks_each_cells_digest(tiny_sweep: tuple[pathlib.Path, dict],
+                                                                              tmp_path: pathlib.Path) -> None:
+    import shutil
+
+    import h5py
+
+    from sb3_bisim.data.loading import load_dataset
+
+    root, _ = tiny_sweep
+    card_path = root / "results" / "tiny" / "hopper-random-v5" / "dataset.json"
+    card = json.loads(card_path.read_text())
+    data_path = json.loads(_cell_files(root / "results")[0].read_text())["settings"]["dataset_path"]
+    summary = load_dataset(data_path).summary()
+    assert card["dataset"] == "hopper-random-v5" and card["file"] == pathlib.Path(data_path).name
+    assert card["sha256"] == sweep.dataset_digest(data_path)
+    assert card["transitions"] == summary["transitions"] == 2000 and card["episodes"] == summary["episodes"]
+    assert card["normalized_score"] == pytest.approx(summary["normalized_score"])
+    assert card["versions"]["mujoco"]
+    # the same file again: the card is left as it is
+    before = card_path.stat().st_mtime_ns
+    assert "up to date" in sweep.record_dataset(root / "results", "tiny", "hopper-random-v5", data_path)
+    assert card_path.stat().st_mtime_ns == before
+    # the report: every cell recorded the card's digest
+    results = tmp_path / "results"
+    shutil.copytree(root / "results", results)
+    cards = report.load_dataset_cards(results, "tiny")
+    records = report.load_results(results, "tiny")
+    row = next(line for line in report.datasets_markdown(records, cards) if line.startswith("| hopper-random-v5"))
+    assert row.endswith(f"| `{card['sha256'][:12]}` | 4 | 0 | 0 |")
+    # a file with other bytes: the card is replaced and says so, and the report flags the four cells of the old bytes
+    other = tmp_path / "other.hdf5"
+    shutil.copy(data_path, other)
+    with h5py.File(other, "a") as f:
+        f["rewards"][0] += 1.0
+    said = sweep.record_dataset(results, "tiny", "hopper-random-v5", other)
+    assert "replaced" in said and card["sha256"][:12] in said
+    lines = report.datasets_markdown(records, report.load_dataset_cards(results, "tiny"))
+    row = next(line for line in lines if line.startswith("| hopper-random-v5"))
+    assert row.endswith("| 0 | 4 | 0 |")
+    flagged = next(line for line in lines if line.startswith("**4 cell(s) ran on other bytes"))
+    assert "hopper-random-v5/td3bc/seed0" in flagged and "hopper-random-v5/simsr_rs_ebs/seed1" in flagged
+    # a cell that recorded no digest (before 2026-12-17) counts as not recorded
+    del records[0]["settings"]["dataset_sha256"]
+    row = next(line for line in report.datasets_markdown(records, report.load_dataset_cards(results, "tiny"))
+               if line.startswith("| hopper-random-v5"))
+    assert row.endswith("| 0 | 3 | 1 |")
+    assert "## Datasets" in report.markdown(records, "tiny", report.compute_statistics(records, reps=50),
+                                            report.load_dataset_cards(results, "tiny"))
+
+
 def test_rerun_skips_finished_cells_and_reruns_a_missing_one(tiny_sweep: tuple[pathlib.Path, dict],
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     root, _ = tiny_sweep
