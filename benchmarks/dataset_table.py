@@ -21,7 +21,9 @@ import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import mujoco
 import torch as th
+from sweep import cpu_model
 
 from sb3_bisim.data.generate import make_dataset
 from sb3_bisim.data.loading import load_dataset
@@ -91,8 +93,9 @@ def build_table(size: int, ids: list[str] | None = None) -> str:
         "# Generated v5 datasets beside D4RL v2",
         "",
         f"Made by `benchmarks/dataset_table.py --size {size}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
-        " (seed 0). Sizes are capped at `--size` (medium-expert: twice that; medium-replay: the whole training log up"
-        " to the medium checkpoint); the full datasets are 1M (medium-expert 2M) transitions.",
+        f" (seed 0) with mujoco {mujoco.__version__} on {cpu_model()}: the bytes, and so the returns, depend on both"
+        " (the README's Datasets section). Sizes are capped at `--size` (medium-expert: twice that; medium-replay:"
+        " the whole training log up to the medium checkpoint); the full datasets are 1M (medium-expert 2M) transitions.",
         "Normalised score = `100 (R - R_random) / (R_expert - R_random)` with D4RL's reference returns.",
         "\"Policy eval\" is the behaviour policy's own score at selection (10 deterministic episodes) and the training step.",
         "The D4RL v2 columns are approximate figures for the original datasets (transitions; mean normalised return of"
