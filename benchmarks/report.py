@@ -20,6 +20,7 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
 
     python benchmarks/report.py [--protocol mini|paper12|ablations|representations|normalized]
                                 [--results benchmarks/results/sweep] [--out DIR]
+    python benchmarks/report.py --protocol paper12 --since 2026-12-17T10:37   # the cells finished since, a line each
 """
 
 from __future__ import annotations
@@ -872,6 +873,38 @@ def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_d
     return {"report": report, "plots": drawn, "records": len(records)}
 
 
+def finished_since(records: list[dict[str, Any]], since: str) -> list[str]:
+    """The cells finished at or after ``since`` (ISO 8601 UTC, e.g. ``2026-12-17T10:37``, as a prefix of the records'
+    ``finished_at``), oldest first: a line each with the final score, the evaluations before it and the CPU time,
+    what a closing note quotes.
+
+    :raises ReportError: ``since`` is not a date and time of that form
+    """
+    import datetime
+
+    try:
+        start = datetime.datetime.fromisoformat(since.removesuffix("Z")).replace(tzinfo=datetime.timezone.utc)
+    except ValueError:
+        raise ReportError(f"--since: expected a UTC date and time like 2026-12-17T10:37, got {since!r}") from None
+
+    def when(record: dict[str, Any]) -> datetime.datetime | None:
+        try:
+            stamp = datetime.datetime.fromisoformat(str(record.get("finished_at", "")).removesuffix("Z"))
+        except ValueError:
+            return None
+        return stamp.replace(tzinfo=datetime.timezone.utc)
+
+    stamped = [(when(r), r) for r in records]
+    lines = []
+    for _, r in sorted(((t, r) for t, r in stamped if t is not None and t >= start), key=lambda pair: pair[0]):
+        evaluations = ", ".join(f"{x:.1f}" for x in (r.get("eval") or {}).get("normalized_scores", [])[:-1])
+        cpu = r.get("cpu_time_s")
+        lines.append(f"{r['finished_at']} {r['dataset']}/{r['variant']}/seed{r['seed']}: "
+                     f"{r['final_normalized_score']:.1f}" + (f" (evaluations before: {evaluations})" if evaluations else "")
+                     + (f", {cpu / 60:.0f} CPU min" if cpu else ""))
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--protocol", default="mini")
@@ -880,7 +913,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=REPS, help=f"bootstrap replicates (default {REPS})")
     parser.add_argument("--no-plots", action="store_true",
                         help="write report.md only, leaving the PNGs as they are (for a running sweep's commits)")
+    parser.add_argument("--since", default=None, metavar="UTC",
+                        help="print the cells finished since then (e.g. 2026-12-17T10:37) and write nothing")
     args = parser.parse_args(argv)
+    if args.since is not None:
+        try:
+            lines = finished_since(load_results(args.results, args.protocol), args.since)
+        except ReportError as error:
+            print(f"report.py: error: {error}", file=sys.stderr)
+            return 2
+        print("\n".join(lines) if lines else f"no {args.protocol} cell finished since {args.since}")
+        return 0
     try:
         written = write_report(args.protocol, args.results, args.out, args.reps, plots=not args.no_plots)
     except ReportError as error:

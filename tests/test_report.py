@@ -327,3 +327,28 @@ def test_claims_use_paired_differences_and_the_stated_rule() -> None:
     text = "\n".join(report.claims_markdown(records))
     assert ("| SimSR without RS fails (RS restores it) | Figure 2 | simsr_rs - simsr | +35.3 ± 5.4 | 3 | 3/3 | supported |"
             in text)
+
+
+def test_since_lists_the_cells_finished_from_then_on_oldest_first_and_writes_nothing(tmp_path: pathlib.Path,
+                                                                                     capsys) -> None:
+    def cell(dataset: str, variant: str, seed: int, finished: str, scores: list[float], cpu: float | None) -> None:
+        path = tmp_path / "p" / dataset / variant / f"seed{seed}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record = {"dataset": dataset, "variant": variant, "seed": seed, "finished_at": finished,
+                  "final_normalized_score": scores[-1], "eval": {"normalized_scores": scores}}
+        if cpu is not None:
+            record["cpu_time_s"] = cpu
+        path.write_text(json.dumps(record))
+
+    cell("a-medium-v5", "td3bc", 0, "2026-12-17T10:36:59Z", [1.0, 2.0], 60.0)  # a second before: left out
+    cell("a-medium-v5", "mico", 1, "2026-12-17T12:00:00Z", [3.0, 4.0, 5.5], None)
+    cell("b-medium-v5", "td3bc", 0, "2026-12-17T10:37:00Z", [7.25], 1500.0)
+    assert report.main(["--protocol", "p", "--results", str(tmp_path), "--since", "2026-12-17T10:37"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "2026-12-17T10:37:00Z b-medium-v5/td3bc/seed0: 7.2, 25 CPU min",
+        "2026-12-17T12:00:00Z a-medium-v5/mico/seed1: 5.5 (evaluations before: 3.0, 4.0)"]
+    assert report.main(["--protocol", "p", "--results", str(tmp_path), "--since", "2026-12-18T00:00"]) == 0
+    assert capsys.readouterr().out.strip() == "no p cell finished since 2026-12-18T00:00"
+    assert report.main(["--protocol", "p", "--results", str(tmp_path), "--since", "noon"]) == 2
+    assert "expected a UTC date and time" in capsys.readouterr().err
+    assert not (tmp_path / "p" / "report.md").exists() and not (pathlib.Path(report.HERE) / "results" / "p").exists()
