@@ -13,8 +13,9 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
   rliable (``pip install 'sb3-bisim[report]'``). Strata are datasets and rliable needs the same number of runs in
   each, so each dataset contributes its first ``n`` seeds, ``n`` the smallest count among the variant's datasets;
 - what the paper's text says each D4RL figure shows (``PAPER_FIGURES``), and the paper's claims (``CLAIMS``) against
-  paired differences of the final scores, overall and per dataset, with the rule stated; the expectile and c_r
-  ablations when the protocol has them;
+  paired differences of the final scores, overall and per dataset, with the rule stated, and again on the mean of
+  each cell's last three evaluations (a check that a verdict does not rest on one noisy final evaluation); the
+  expectile and c_r ablations when the protocol has them;
 - ``curves_<dataset>.png``: normalised score against TD3+BC steps, mean +- standard error over seeds, per variant;
 - ``diagnostics_<dataset>.png``: effective dimension (srank) and bisimulation residual against pretraining steps.
 
@@ -423,6 +424,8 @@ CLAIMS: tuple[tuple[str, str, str, str, str], ...] = (
 #: the margin, in normalised points, of the "equal" (both bounds within it) and "not_below" (lower bound above
 #: minus it) claims: a difference smaller than this is not one the sweep's seeds could tell apart from noise
 EQUAL_TOLERANCE = 5.0
+#: evaluations averaged by the claims' robustness check (:func:`robustness_markdown`)
+LAST_EVALUATIONS = 3
 #: Student's t 97.5% quantiles for 1 to 30 degrees of freedom (the half-width of a 95% interval in standard errors)
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
          2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
@@ -555,16 +558,49 @@ def claims_markdown(records: list[dict[str, Any]]) -> list[str]:
              "either way (with one seed a dataset the two agree).", "",
              "| claim | paper | a - b | difference | pairs | a > b in | verdict | across datasets |",
              "|---|---|---|---|---|---|---|---|"]
-    for claim, a, b, kind, where in CLAIMS:
-        differences = paired_differences(records, a, b)
-        if differences:
-            lines.append(_claim_row(claim, a, b, differences, kind, where, across_datasets(records, a, b, kind)))
+    lines += _claim_rows(records, final_score)
     dims = paired_differences(records, "simsr_rs", "simsr", value=final_effective_dim)
     if dims:
         lines.append(_claim_row("without RS the effective dimension drops (last pretraining value)", "simsr_rs",
                                 "simsr", dims, "greater", "Figure 1",
                                 across_datasets(records, "simsr_rs", "simsr", "greater", final_effective_dim)))
     return [*lines, ""]
+
+
+def _claim_rows(records: list[dict[str, Any]], value: Callable[[dict[str, Any]], float | None]) -> list[str]:
+    """A row of the claims table for each claim of :data:`CLAIMS` with a pair, on ``value`` of each cell."""
+    rows = []
+    for claim, a, b, kind, where in CLAIMS:
+        differences = paired_differences(records, a, b, value=value)
+        if differences:
+            rows.append(_claim_row(claim, a, b, differences, kind, where, across_datasets(records, a, b, kind, value)))
+    return rows
+
+
+def last_evaluations_mean(record: dict[str, Any], n: int = LAST_EVALUATIONS) -> float | None:
+    """The mean of a cell's last ``n`` evaluations' normalised scores (None with fewer than ``n``)."""
+    scores = (record.get("eval") or {}).get("normalized_scores") or []
+    return float(np.mean(scores[-n:])) if len(scores) >= n else None
+
+
+def robustness_markdown(records: list[dict[str, Any]], n: int = LAST_EVALUATIONS) -> list[str]:
+    """The claims again on the mean of each cell's last ``n`` evaluations: whether a verdict rests on one final
+    evaluation of a policy whose score swings from one evaluation to the next."""
+    rows = _claim_rows(records, lambda record: last_evaluations_mean(record, n))
+    if not rows:
+        return []
+    curves = [r for r in records if len((r.get("eval") or {}).get("normalized_scores") or []) >= 2]
+    widest = max(curves, key=lambda r: np.ptp(r["eval"]["normalized_scores"]), default=None)
+    example = "" if widest is None else (
+        f" (the widest here: {widest['dataset']}/{widest['variant']}/seed{widest['seed']}, "
+        + ", ".join(f"{x:.1f}" for x in widest["eval"]["normalized_scores"]) + ")")
+    return ["## The claims on the mean of the last evaluations (a check of the above)", "",
+            f"The same pairs and rule on the mean of each cell's last {n} evaluations instead of the final one (in "
+            "paper12: 30k, 40k and 50k steps, 5, 5 and 10 episodes). A single final evaluation of a short run carries "
+            f"the policy's swings from one evaluation to the next{example}; a verdict that differs here rests on "
+            "where the run happened to stop.", "",
+            "| claim | paper | a - b | difference | pairs | a > b in | verdict | across datasets |",
+            "|---|---|---|---|---|---|---|---|", *rows, ""]
 
 
 def _mark(differences: list[float], kind: str) -> str:
@@ -821,8 +857,8 @@ def markdown(records: list[dict[str, Any]], protocol: str, statistics: dict[str,
     lines += ["## Cells", "", *coverage_markdown(records), *(datasets_markdown(records, cards) if cards else []),
               "## Final normalised score per dataset", "", *score_markdown(records)]
     lines += statistics_markdown(statistics)
-    lines += [*paper_figures_markdown(), *claims_markdown(records), *per_dataset_claims_markdown(records),
-              *ablations_markdown(records)]
+    lines += [*paper_figures_markdown(), *claims_markdown(records), *robustness_markdown(records),
+              *per_dataset_claims_markdown(records), *ablations_markdown(records)]
     datasets = sorted({r["dataset"] for r in records})
     lines += ["## Plots", "", *[f"![{d}](curves_{d}.png)" for d in datasets]]
     lines += [f"![{d} diagnostics](diagnostics_{d}.png)" for d in datasets

@@ -352,3 +352,27 @@ def test_since_lists_the_cells_finished_from_then_on_oldest_first_and_writes_not
     assert report.main(["--protocol", "p", "--results", str(tmp_path), "--since", "noon"]) == 2
     assert "expected a UTC date and time" in capsys.readouterr().err
     assert not (tmp_path / "p" / "report.md").exists() and not (pathlib.Path(report.HERE) / "results" / "p").exists()
+
+
+def test_the_robustness_check_puts_the_claims_on_the_mean_of_the_last_three_evaluations(tmp_path) -> None:
+    # EBS beats SimSR+RS at the final evaluation of every seed (+10, +12, +14) but not over the last three
+    # evaluations: simsr_rs_ebs (0, 0, 40 + 2s) against simsr_rs (20, 20, 30): means (40 + 2s) / 3 - 70 / 3
+    records = []
+    for seed in (0, 1, 2):
+        for variant, curve in (("simsr_rs_ebs", [5.0, 0.0, 0.0, 40.0 + 2 * seed]), ("simsr_rs", [5.0, 20.0, 20.0, 30.0])):
+            record = write_cell(tmp_path, _protocol(["simsr_rs", "simsr_rs_ebs"]), "a-medium-v5", variant, seed,
+                                curve[-1])
+            record["eval"] = {"steps": [10, 20, 30, 40], "normalized_scores": curve}
+            records.append(record)
+    assert report.last_evaluations_mean(records[0]) == pytest.approx(40.0 / 3)
+    assert report.last_evaluations_mean({"eval": {"normalized_scores": [1.0, 2.0]}}) is None
+    final = next(line for line in report.claims_markdown(records) if line.startswith("| EBS improves SimSR"))
+    assert "| +12.0 ± 1.2 | 3 | 3/3 | supported |" in final
+    lines = report.robustness_markdown(records)
+    row = next(line for line in lines if line.startswith("| EBS improves SimSR"))
+    # differences (40 + 2s - 70) / 3 = -10, -9.33, -8.67: mean -9.33, SE 0.385; t(2) 4.303 -> [-11.0, -7.7]
+    assert "| -9.3 ± 0.4 | 3 | 0/3 | contradicted |" in row
+    assert "a-medium-v5/simsr_rs_ebs/seed2, 5.0, 0.0, 0.0, 44.0" in "\n".join(lines)  # the widest swing, named
+    text = report.markdown(records, "p", report.compute_statistics(records, reps=50))
+    assert text.index("## The paper's claims against") < text.index("## The claims on the mean of the last") < text.index(
+        "## The paper's claims beside ours")
