@@ -8,6 +8,7 @@
 #   bash benchmarks/background.sh stop             # end them (a running cell resumes from its checkpoint next time)
 #   bash benchmarks/background.sh pause|resume     # SIGSTOP / SIGCONT the workers (for a benchmark on quiet cores)
 #   bash benchmarks/background.sh status           # processes, the last finished cells, counts per protocol
+#   bash benchmarks/background.sh estimate         # core-hours left per queue line (sweep.py --dry-run; ~30 s)
 #
 # Each worker runs from its own git worktree of main's HEAD at start (so edits to main mid-session do not change the
 # code a cell runs), at nice 19 with one torch thread, and writes its cells into main's benchmarks/results/sweep. The
@@ -146,6 +147,19 @@ status() {
   echo "cells: $(counts)"
 }
 
+estimate() {  # the cost of each queue line's cells left (sweep.py --dry-run: from the finished cells' CPU seconds)
+  local line protocol variants datasets said hours total=0
+  for line in "${QUEUE_2[@]}"; do
+    read -r protocol variants datasets <<<"$line"
+    said="$(PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 5 "$PY" "$MAIN/benchmarks/sweep.py" --protocol "$protocol" \
+      ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} --out "$OUT" --dry-run \
+      --d3rlpy-python "$D3RLPY/bin/python" 2>&1 | sed -n 's/^estimated cost of the \(.*\); .* on 1 worker(s)$/\1/p')"
+    echo "$protocol ${variants:-(all variants)}${datasets:+ on $datasets}: ${said:-no estimate}"
+    hours="$(sed -n 's/.*: \([0-9.]*\) core-hours.*/\1/p' <<<"$said")"
+    total="$(awk -v a="$total" -v b="${hours:-0}" 'BEGIN { print a + b }')"
+  done
+  echo "in all: $total core-hours (cells running now count as left)"
+}
 main() {
   local cmd="${1:-status}"
   shift || true
@@ -156,10 +170,11 @@ main() {
     pause) signal_workers STOP ;;
     resume) signal_workers CONT ;;
     status) status ;;
+    estimate) estimate ;;
     worker) worker "$@" ;;
     commit_loop) commit_loop ;;
     commit) commit_once ;;
-    *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, commit)" >&2; exit 2 ;;
+    *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, estimate, commit)" >&2; exit 2 ;;
   esac
 }
 

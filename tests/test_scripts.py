@@ -10,6 +10,7 @@ from __future__ import annotations
 import ast
 import importlib
 import importlib.util
+import os
 import subprocess
 from pathlib import Path
 
@@ -89,3 +90,19 @@ def test_background_script_refuses_an_unknown_command_and_names_the_commands() -
     result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "bogus"], capture_output=True, text=True)
     assert result.returncode == 2
     assert "unknown command bogus" in result.stderr and "start [workers]" in result.stderr
+
+
+def test_background_estimate_reads_each_dry_run_and_adds_them_up(tmp_path: Path) -> None:
+    # a stand-in for the sweep venv's python: the dry run's last lines, 1.5 core-hours a queue line
+    fake = tmp_path / "sweepvenv" / "bin" / "python"
+    fake.parent.mkdir(parents=True)
+    fake.write_text("#!/bin/sh\necho 'would run x'\n"
+                    "echo 'estimated cost of the 5 cells to run: 1.5 core-hours (from 9 finished cells); 1.5 h on 1 "
+                    "worker(s)'\necho 'done: 0 ran'\n")
+    fake.chmod(0o755)
+    result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "estimate"], capture_output=True,
+                            text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert len(lines) == 6 and lines[-1] == "in all: 7.5 core-hours (cells running now count as left)"
+    assert lines[2] == "paper12 (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
