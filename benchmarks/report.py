@@ -138,7 +138,8 @@ def coverage_markdown(records: list[dict[str, Any]]) -> list[str]:
 
 def load_dataset_cards(results_root: str | os.PathLike, protocol: str) -> dict[str, dict[str, Any]]:
     """``{dataset: card}`` from the ``<results>/<protocol>/<dataset>/dataset.json`` the sweep writes
-    (``sweep.record_dataset``); an unreadable card is left out (the section then says the dataset has none).
+    (``sweep.record_dataset``); an unreadable card, or one without its digest and sizes, is left out (the section
+    then says the dataset has none).
     """
     cards = {}
     for path in sorted((pathlib.Path(results_root) / protocol).glob("*/dataset.json")):
@@ -146,7 +147,8 @@ def load_dataset_cards(results_root: str | os.PathLike, protocol: str) -> dict[s
             card = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError, OSError):
             continue
-        if isinstance(card, dict) and isinstance(card.get("dataset"), str):
+        if (isinstance(card, dict) and isinstance(card.get("dataset"), str) and isinstance(card.get("sha256"), str)
+                and all(isinstance(card.get(key), int) for key in ("transitions", "episodes"))):
             cards[card["dataset"]] = card
     return cards
 

@@ -142,6 +142,12 @@ def test_the_sweep_cards_its_dataset_and_the_report_checks_each_cells_digest(tin
     assert row.endswith("| 0 | 4 | 0 |")
     flagged = next(line for line in lines if line.startswith("**4 cell(s) ran on other bytes"))
     assert "hopper-random-v5/td3bc/seed0" in flagged and "hopper-random-v5/simsr_rs_ebs/seed1" in flagged
+    # a card that is not one (no digest, or not JSON) is left out, and the row says so
+    (results / "tiny" / "hopper-random-v5" / "dataset.json").write_text(json.dumps({"dataset": "hopper-random-v5"}))
+    assert report.load_dataset_cards(results, "tiny") == {}
+    row = next(line for line in report.datasets_markdown(records, {}) if line.startswith("| hopper-random-v5"))
+    assert row == "| hopper-random-v5 | no card | | | | | 4 recorded | 0 |"
+    sweep.record_dataset(results, "tiny", "hopper-random-v5", other)
     # a cell that recorded no digest (before 2026-12-17) counts as not recorded
     del records[0]["settings"]["dataset_sha256"]
     row = next(line for line in report.datasets_markdown(records, report.load_dataset_cards(results, "tiny"))
