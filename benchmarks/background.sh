@@ -9,6 +9,8 @@
 #   bash benchmarks/background.sh pause|resume     # SIGSTOP / SIGCONT the workers (for a benchmark on quiet cores)
 #   bash benchmarks/background.sh status           # processes, the last finished cells, counts per protocol
 #   bash benchmarks/background.sh estimate         # core-hours left per queue line (sweep.py --dry-run; ~30 s)
+#   bash benchmarks/background.sh status-file [F]  # counts, estimate and the last 12 h's cells into F (markdown;
+#                                                  # default benchmarks/results/sweep_status.md, which commit writes)
 #
 # Each worker runs from its own git worktree of main's HEAD at start (so edits to main mid-session do not change the
 # code a cell runs), at nice 19 with one torch thread, and writes its cells into main's benchmarks/results/sweep. The
@@ -95,8 +97,9 @@ commit_once() {
         >/dev/null 2>&1 || echo "report $protocol failed"
     fi
   done
+  write_status benchmarks/results/sweep_status.md || echo "status file failed"
   local paths=(benchmarks/results/sweep benchmarks/results/paper12 benchmarks/results/ablations
-               benchmarks/results/representations benchmarks/results/normalized)
+               benchmarks/results/representations benchmarks/results/normalized benchmarks/results/sweep_status.md)
   local existing=() p
   for p in "${paths[@]}"; do [ -e "$p" ] && existing+=("$p"); done
   (
@@ -107,6 +110,30 @@ commit_once() {
       echo "$(date -u +%FT%TZ) committed $(git rev-parse --short HEAD)"
     fi
   ) 9>/tmp/git.lock
+}
+
+write_status() {  # FILE: the cells in, the core-hours left and the last 12 hours' cells, as markdown (written whole)
+  local file="$1" tmp protocol
+  tmp="$(mktemp "$file.XXXXXX")"
+  {
+    echo "# The background sweeps"
+    echo
+    echo "Written by \`bash benchmarks/background.sh status-file\` (the commit loop writes it every 30 minutes) at $(date -u +%FT%TZ)."
+    echo
+    echo "Cells in: $(counts)."
+    echo
+    echo "Core-hours left (\`sweep.py --dry-run\` per queue line, from the finished cells' CPU seconds):"
+    echo
+    estimate | sed 's/^/- /'
+    echo
+    echo "Cells finished in the last 12 hours (\`python benchmarks/report.py --protocol P --since UTC\`):"
+    echo
+    for protocol in paper12 ablations representations normalized; do
+      PYTHONPATH="$MAIN" nice -n 19 "$PY" "$MAIN/benchmarks/report.py" --protocol "$protocol" --results "$OUT" \
+        --since "$(date -u -d '12 hours ago' +%FT%H:%M)" | sed "s/^/- $protocol: /"
+    done
+  } >"$tmp"
+  mv "$tmp" "$file"
 }
 
 commit_loop() {
@@ -171,10 +198,11 @@ main() {
     resume) signal_workers CONT ;;
     status) status ;;
     estimate) estimate ;;
+    status-file) write_status "${1:-$MAIN/benchmarks/results/sweep_status.md}" ;;
     worker) worker "$@" ;;
     commit_loop) commit_loop ;;
     commit) commit_once ;;
-    *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, estimate, commit)" >&2; exit 2 ;;
+    *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, estimate, status-file [file], commit)" >&2; exit 2 ;;
   esac
 }
 

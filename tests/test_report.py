@@ -343,10 +343,14 @@ def test_since_lists_the_cells_finished_from_then_on_oldest_first_and_writes_not
     cell("a-medium-v5", "td3bc", 0, "2026-12-17T10:36:59Z", [1.0, 2.0], 60.0)  # a second before: left out
     cell("a-medium-v5", "mico", 1, "2026-12-17T12:00:00Z", [3.0, 4.0, 5.5], None)
     cell("b-medium-v5", "td3bc", 0, "2026-12-17T10:37:00Z", [7.25], 1500.0)
+    cell("b-medium-v5", "mico", 0, "2026-12-17T11:00:00Z", [9.0], None)  # a copy of another protocol's cell
+    copy = tmp_path / "p" / "b-medium-v5" / "mico" / "seed0.json"
+    copy.write_text(json.dumps({**json.loads(copy.read_text()), "reused_from": "q/b-medium-v5/mico/seed0.json"}))
     assert report.main(["--protocol", "p", "--results", str(tmp_path), "--since", "2026-12-17T10:37"]) == 0
     assert capsys.readouterr().out.splitlines() == [
         "2026-12-17T10:37:00Z b-medium-v5/td3bc/seed0: 7.2, 25 CPU min",
-        "2026-12-17T12:00:00Z a-medium-v5/mico/seed1: 5.5 (evaluations before: 3.0, 4.0)"]
+        "2026-12-17T12:00:00Z a-medium-v5/mico/seed1: 5.5 (evaluations before: 3.0, 4.0)",
+        "(and 1 copies of other protocols' cells, e.g. q/b-medium-v5/mico/seed0.json)"]
     assert report.main(["--protocol", "p", "--results", str(tmp_path), "--since", "2026-12-18T00:00"]) == 0
     assert capsys.readouterr().out.strip() == "no p cell finished since 2026-12-18T00:00"
     assert report.main(["--protocol", "p", "--results", str(tmp_path), "--since", "noon"]) == 2
