@@ -170,6 +170,14 @@ signal_workers() { pkill "-$1" -f "benchmarks/sweep.py|multiprocessing.spawn|d3r
 
 status() {
   echo "processes:"; pgrep -af "background.sh|benchmarks/sweep.py" | grep -v pgrep || echo "  none"
+  echo "running cells (a claim whose process is alive):"
+  local claim pid
+  while IFS= read -r claim; do
+    pid="$(sed -n 's/.*"pid": \([0-9]*\).*/\1/p' "$claim")"
+    if [ -n "$pid" ] && kill -0 "$pid" 2>/dev/null; then
+      echo "  ${claim#"$OUT"/} (pid $pid, since $(sed -n 's/.*"started": "\([^"]*\)".*/\1/p' "$claim"))"
+    fi
+  done < <(find "$OUT" -name 'seed*.claim' 2>/dev/null | sort)
   echo "last finished cells:"; grep -h "final normalised score" "$LOGS"/worker*.log 2>/dev/null | tail -5 || true
   echo "cells: $(counts)"
 }
