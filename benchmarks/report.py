@@ -27,6 +27,7 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import os
@@ -912,15 +913,13 @@ def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_d
 
 
 def finished_since(records: list[dict[str, Any]], since: str) -> list[str]:
-    """The cells finished at or after ``since`` (ISO 8601 UTC, e.g. ``2026-12-17T10:37``, as a prefix of the records'
+    """The cells finished at or after ``since`` (ISO 8601 UTC, e.g. ``2026-12-17T10:37``, against the records'
     ``finished_at``), oldest first: a line each with the final score, the evaluations before it and the CPU time,
     what a closing note quotes. Copies of another protocol's cells (``reused_from``) are counted in a last line, not
     listed: their own protocol lists them.
 
     :raises ReportError: ``since`` is not a date and time of that form
     """
-    import datetime
-
     try:
         start = datetime.datetime.fromisoformat(since.removesuffix("Z")).replace(tzinfo=datetime.timezone.utc)
     except ValueError:
@@ -933,11 +932,11 @@ def finished_since(records: list[dict[str, Any]], since: str) -> list[str]:
             return None
         return stamp.replace(tzinfo=datetime.timezone.utc)
 
-    recent = sorted(((t, r) for t, r in ((when(r), r) for r in records) if t is not None and t >= start),
-                    key=lambda pair: pair[0])
-    copies = [r for _, r in recent if r.get("reused_from")]
+    recent = [r for t, r in sorted(((when(r), r) for r in records), key=lambda pair: pair[0] or start)
+              if t is not None and t >= start]
+    copies = [r for r in recent if r.get("reused_from")]
     lines = []
-    for _, r in ((t, r) for t, r in recent if not r.get("reused_from")):
+    for r in (r for r in recent if not r.get("reused_from")):
         evaluations = ", ".join(f"{x:.1f}" for x in (r.get("eval") or {}).get("normalized_scores", [])[:-1])
         cpu = r.get("cpu_time_s")
         lines.append(f"{r['finished_at']} {r['dataset']}/{r['variant']}/seed{r['seed']}: "
