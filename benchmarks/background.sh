@@ -186,7 +186,7 @@ estimate() {  # the cost of each queue line's cells left (sweep.py --dry-run: fr
   local line protocol variants datasets said hours total=0
   for line in "${QUEUE_2[@]}"; do
     read -r protocol variants datasets <<<"$line"
-    said="$(PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 5 "$PY" "$MAIN/benchmarks/sweep.py" --protocol "$protocol" \
+    said="$(PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" "$MAIN/benchmarks/sweep.py" --protocol "$protocol" \
       ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} --out "$OUT" --dry-run \
       --d3rlpy-python "$D3RLPY/bin/python" 2>&1 | sed -n 's/^estimated cost of the \(.*\); .* on 1 worker(s)$/\1/p')"
     echo "$protocol ${variants:-(all variants)}${datasets:+ on $datasets}: ${said:-no estimate}"
