@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The long sweeps (paper12, ablations, representations, normalized) in the background on one machine, resumable
+# The long sweeps (paper12, ablations, representations, normalized, controls) in the background on one machine, resumable
 # across sessions: a session's processes end with it, and a new session may start on a bare machine.
 #
 #   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; 1.6 min when bare)
@@ -31,14 +31,17 @@ MUJOCO_VERSION="4.0.1"
 PY="$VENV/bin/python"
 OWN_REPR="curl,driml,homer,inverse,simsr_full,mico_dyn,mico_dyn_mean"
 OWN_NORM="mico_norm,mico_ebs_norm,simsr_rs_ebs_norm"
+OWN_CONTROLS="random_encoder"
+# every protocol the background sweeps run, in the order the status and the commits list them
+PROTOCOLS="paper12 ablations representations normalized controls"
 # representations' walker2d-medium-expert has 200k transitions (paper12's 400k), so its td3bc and simsr_rs_ebs cells
 # are not paper12's and run here; on its other three datasets they are paper12's, copied by the commit loop
 REPR_OWN_BASELINES="td3bc,simsr_rs_ebs walker2d-medium-expert-v5"
 # one sweep per line: protocol, and where only some of its cells are this queue's, the variants and datasets
 QUEUE_1=("paper12" "ablations" "representations $OWN_REPR" "representations $REPR_OWN_BASELINES"
-         "normalized $OWN_NORM")
+         "normalized $OWN_NORM" "controls $OWN_CONTROLS")
 QUEUE_2=("representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12" "ablations"
-         "normalized $OWN_NORM")
+         "normalized $OWN_NORM" "controls $OWN_CONTROLS")
 
 setup() {
   mkdir -p "$LOGS"
@@ -68,13 +71,14 @@ worker() {  # worker K: its queue, one sweep after another, from its worktree at
 }
 
 counts() {  # "paper12 45/204, ..." from the cells on disk
-  (cd "$MAIN" && PYTHONPATH="$MAIN" "$PY" - "$OUT" <<'PY'
+  # shellcheck disable=SC2086  # the protocols are words
+  (cd "$MAIN" && PYTHONPATH="$MAIN" "$PY" - "$OUT" $PROTOCOLS <<'PY'
 import sys
 sys.path.insert(0, "benchmarks")
 import report
 import sweep
 parts = []
-for name in ("paper12", "ablations", "representations", "normalized"):
+for name in sys.argv[2:]:
     protocol = sweep.PROTOCOLS[name]
     total = len(protocol.seeds) * sum(len(protocol.variants_of(d)) for d in protocol.datasets)
     parts.append(f"{name} {len(report.load_results(sys.argv[1], name))}/{total}")
@@ -85,13 +89,13 @@ PY
 
 commit_once() {
   cd "$MAIN"
-  for line in "representations $OWN_REPR" "normalized $OWN_NORM"; do
+  for line in "representations $OWN_REPR" "normalized $OWN_NORM" "controls $OWN_CONTROLS"; do
     read -r protocol _ <<<"$line"
     PYTHONPATH="$MAIN" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" --reuse-only --out "$OUT" \
       >/dev/null 2>&1 || true
   done
   local protocol
-  for protocol in paper12 ablations representations normalized; do
+  for protocol in $PROTOCOLS; do
     if [ -d "$OUT/$protocol" ]; then
       PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" benchmarks/report.py --protocol "$protocol" --no-plots \
         >/dev/null 2>&1 || echo "report $protocol failed"
@@ -99,7 +103,8 @@ commit_once() {
   done
   write_status benchmarks/results/sweep_status.md || echo "status file failed"
   local paths=(benchmarks/results/sweep benchmarks/results/paper12 benchmarks/results/ablations
-               benchmarks/results/representations benchmarks/results/normalized benchmarks/results/sweep_status.md)
+               benchmarks/results/representations benchmarks/results/normalized benchmarks/results/controls
+               benchmarks/results/sweep_status.md)
   local existing=() p
   for p in "${paths[@]}"; do [ -e "$p" ] && existing+=("$p"); done
   (
@@ -128,7 +133,7 @@ write_status() {  # FILE: the cells in, the core-hours left and the last 12 hour
     echo
     echo "Cells finished in the last 12 hours (\`python benchmarks/report.py --protocol P --since UTC\`):"
     echo
-    for protocol in paper12 ablations representations normalized; do
+    for protocol in $PROTOCOLS; do
       PYTHONPATH="$MAIN" nice -n 19 "$PY" "$MAIN/benchmarks/report.py" --protocol "$protocol" --results "$OUT" \
         --since "$(date -u -d '12 hours ago' +%FT%H:%M)" | sed "s/^/- $protocol: /"
     done

@@ -19,7 +19,7 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
 - ``curves_<dataset>.png``: normalised score against TD3+BC steps, mean +- standard error over seeds, per variant;
 - ``diagnostics_<dataset>.png``: effective dimension (srank) and bisimulation residual against pretraining steps.
 
-    python benchmarks/report.py [--protocol mini|paper12|ablations|representations|normalized]
+    python benchmarks/report.py [--protocol mini|paper12|ablations|representations|normalized|controls]
                                 [--results benchmarks/results/sweep] [--out DIR]
     python benchmarks/report.py --protocol paper12 --since 2026-12-17T10:37   # the cells finished since, a line each
 """
@@ -423,6 +423,11 @@ CLAIMS: tuple[tuple[str, str, str, str, str], ...] = (
      "ours (feature scale)"),
     ("MICo+EBS on normalised features at or above TD3BC", "mico_ebs_norm", "td3bc", "not_below",
      "ours (feature scale)"),
+    # not the paper's: the control of the frozen-encoder pipeline (protocol controls)
+    ("SimSR+RS+EBS pretraining improves on its initial (random) encoder", "simsr_rs_ebs", "random_encoder", "greater",
+     "ours (control)"),
+    ("a random frozen encoder at or above TD3BC on raw states", "random_encoder", "td3bc", "not_below",
+     "ours (control)"),
 )
 #: the margin, in normalised points, of the "equal" (both bounds within it) and "not_below" (lower bound above
 #: minus it) claims: a difference smaller than this is not one the sweep's seeds could tell apart from noise

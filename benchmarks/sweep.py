@@ -14,7 +14,8 @@ departure from the paper: without it MICo diverges on hopper, see ``benchmarks/m
 ``benchmarks/d3rlpy_runner.py``; made by ``benchmarks/setup_d3rlpy.sh``, skipped with a message when it is missing).
 ``sb3_bisim.variants`` has the others: the appendix's ablations, the representation baselines (``curl``,
 ``driml``, ``homer``, ``inverse``, ``simsr_full``, ``mico_dyn``) and the ``_norm`` variants (TD3BC on the frozen
-features normalised with their dataset mean and std; not the paper's).
+features normalised with their dataset mean and std; not the paper's) and ``random_encoder`` (the control: the
+encoder of ``simsr_rs_ebs`` at its initial weights, frozen; not the paper's).
 
 Pixel protocols: ``pixels`` (the paper's V-D4RL table in this package's MuJoCo-pixel form, 8 datasets
 ``{halfcheetah,walker2d}-{medium,medium-replay,medium-expert,expert}-pixels64-v5``, the 7 variants of
@@ -27,7 +28,8 @@ Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 5 to 14 min
 each (mean 9.5 min over the 42 cells run two at a time on 2 cores), 6.7 core-hours: about 3.4 hours on 2 cores;
 it resumes cell by cell, and inside a cell from its last checkpoint), ``paper12`` (the paper's twelve datasets,
 shortened), ``ablations``, ``representations`` (the baselines on four datasets), ``normalized`` (the ``_norm``
-variants), ``full`` (the paper's) and ``tiny`` (tests); ``--dry-run`` lists a protocol's cells and their cost.
+variants), ``controls`` (``random_encoder``: TD3BC on an untrained frozen encoder), ``full`` (the paper's) and
+``tiny`` (tests); ``--dry-run`` lists a protocol's cells and their cost.
 A cell that another protocol ran with the same settings is copied (``reused_from``), not rerun; ``--reuse-only``
 copies those and runs nothing. Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
@@ -203,6 +205,15 @@ PROTOCOLS: dict[str, Protocol] = {
                            checkpoint_every=10_000, final_eval_episodes=10,
                            variants=("mico_norm", "mico_ebs_norm", "simsr_rs_ebs_norm", "mico", "mico_ebs",
                                      "simsr_rs_ebs", "td3bc")),
+    "controls": Protocol("controls", (*_FOUR, "halfcheetah-expert-v5", "walker2d-expert-v5"), (0, 1, 2), 200_000,
+                         10_000, 50_000, 10_000, 5, 500,
+                         note="not the paper's: TD3BC on simsr_rs_ebs's encoder at its initial weights, frozen "
+                         "(random_encoder), against the trained encoder and raw states (the paper12 cells, reused), on "
+                         "the four datasets of representations and the two expert ones where SimSR+RS+EBS failed; "
+                         "paper12's sizes, steps and evaluation",
+                         checkpoint_every=10_000, final_eval_episodes=10,
+                         variants=("random_encoder", "simsr_rs_ebs", "td3bc"),
+                         dataset_sizes=tuple((f"{env}-medium-expert-v5", 400_000) for env in _ENVS)),
     # the pixel half: DrQ+BC cells (sb3_bisim.variants.PIXEL_VARIANTS); seconds_per_step from PIXELS.md's
     # measurements here (one thread, batch 256, 64 px) and from a smoke cell (32 px, batch 32, widths 64)
     "pixels": Protocol("pixels", _PIXELS8, (0, 1, 2), 100_000, 100_000, 550_000, 50_000, 10, 10_000,

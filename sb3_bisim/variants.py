@@ -102,9 +102,18 @@ FEATURE_NORMALIZED: MappingProxyType = _table(*(
             "and std", dict(VARIANTS[name].pretrain), {**VARIANTS[name].td3bc, "normalize_features": True})
     for name in ("mico", "mico_ebs", "simsr_rs_ebs")))
 
+#: not the paper's: a control for the frozen-encoder pipeline. ``random_encoder`` is ``simsr_rs_ebs``'s encoder at
+#: its initial weights (the same seed draws the same weights), frozen: its pretraining runs at learning rate 0, so
+#: the weights never move and its diagnostics are those of the initialisation. TD3BC on it against ``simsr_rs_ebs``
+#: is what the bisimulation objective adds over a random frozen projection of the normalised state
+CONTROLS: MappingProxyType = _table(
+    Variant("random_encoder", "the initial (untrained) weights of simsr_rs_ebs's encoder, frozen (pretraining at "
+            "learning rate 0); not the paper's", dict(_SIMSR_RS, expectile=0.6, learning_rate=0.0)),
+)
+
 #: every variant by name
 ALL_VARIANTS: MappingProxyType = MappingProxyType({**VARIANTS, **ABLATIONS, **REPRESENTATION_BASELINES,
-                                                   **FEATURE_NORMALIZED})
+                                                   **FEATURE_NORMALIZED, **CONTROLS})
 
 
 def get_variant(name: str) -> Variant:

@@ -119,6 +119,22 @@ def test_same_seed_same_losses_and_weights(hopper_data):
     assert runs[0][0] != runs[2][0]
 
 
+def test_learning_rate_zero_keeps_the_initial_weights_of_the_same_seed(hopper_data):
+    # the sweep's random_encoder control: simsr_rs_ebs's pretraining at learning rate 0 is its encoder at step 0
+    from sb3_bisim.variants import get_variant
+
+    control = get_variant("random_encoder").pretrain
+    assert control == {**get_variant("simsr_rs_ebs").pretrain, "learning_rate": 0.0}
+    initial = BisimPretrainer(hopper_data, seed=3, **{**control, "learning_rate": 3e-4}, **SMALL)
+    start = weights(initial.encoder)
+    untrained = BisimPretrainer(hopper_data, seed=3, **control, **SMALL)
+    untrained.learn(10, log_interval=5)
+    assert_same_weights(weights(untrained.encoder), start)
+    assert len(untrained.loss_history) == 2  # it still ran: losses and diagnostics are those of the initial weights
+    initial.learn(10, log_interval=5)
+    assert any(not th.equal(start[k], v) for k, v in weights(initial.encoder).items())
+
+
 def test_seed_leaves_the_global_rng_alone(hopper_data):
     th.manual_seed(123)
     expected = th.rand(3)
@@ -215,7 +231,8 @@ def test_constant_rewards_with_minmax_give_a_clear_error(hopper_data):
 @pytest.mark.parametrize(("kwargs", "match"), [
     (dict(objective="bisim"), "objective"), (dict(reward_scaling="max"), "reward_scaling"),
     (dict(expectile=1.0), "expectile"), (dict(target_update=0.0), "target_update"),
-    (dict(terminal_next_state="next"), "terminal_next_state"),
+    (dict(terminal_next_state="next"), "terminal_next_state"), (dict(learning_rate=-1e-4), "learning_rate"),
+    (dict(learning_rate=float("nan")), "learning_rate"),
 ])
 def test_bad_arguments_give_clear_errors(hopper_data, kwargs, match):
     with pytest.raises(ValueError, match=match):

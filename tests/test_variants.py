@@ -10,6 +10,7 @@ import pytest
 from sb3_bisim.variants import (
     ABLATIONS,
     ALL_VARIANTS,
+    CONTROLS,
     FEATURE_NORMALIZED,
     REPRESENTATION_BASELINES,
     VARIANTS,
@@ -35,7 +36,8 @@ def test_the_table_holds_the_papers_settings() -> None:
     assert VARIANTS["simsr"].pretrain["reward_scaling"] is None and VARIANTS["simsr"].pretrain["reward_scale"] == 1.0
     assert VARIANTS["simsr_rs_ebs_paper"].td3bc == {"reward_scaling": "minmax"} and not VARIANTS["simsr_rs_ebs"].td3bc
     assert {f"simsr_rs_tau{t}" for t in ("0.5", "0.55", "0.6", "0.65", "0.7")} <= set(ABLATIONS)
-    assert set(ALL_VARIANTS) == set(VARIANTS) | set(ABLATIONS) | set(REPRESENTATION_BASELINES) | set(FEATURE_NORMALIZED)
+    assert set(ALL_VARIANTS) == (set(VARIANTS) | set(ABLATIONS) | set(REPRESENTATION_BASELINES) | set(FEATURE_NORMALIZED)
+                                 | set(CONTROLS))
     # a _norm variant is its base variant's pretraining with TD3BC on the normalised features
     assert set(FEATURE_NORMALIZED) == {"mico_norm", "mico_ebs_norm", "simsr_rs_ebs_norm"}
     for name, variant in FEATURE_NORMALIZED.items():

@@ -187,6 +187,8 @@ class BisimPretrainer:
         self.dynamics_target = dynamics_target
         if batch_size <= 0 or not 0.0 < target_update <= 1.0:
             raise ValueError(f"expected batch_size > 0 and target_update in (0, 1], got {batch_size} and {target_update}")
+        if not learning_rate >= 0.0:  # 0 is allowed: the encoder keeps its initial weights (a control)
+            raise ValueError(f"learning_rate: expected a number >= 0, got {learning_rate!r}")
         n_terminals = int(np.count_nonzero(dataset.terminals))
         if self.objective.name == "mico" and not terminal_mask and terminal_next_state == "true" and n_terminals:
             warnings.warn(_MICO_TERMINAL_WARNING.format(source=dataset.source, n_terminals=n_terminals), UserWarning,
@@ -581,7 +583,8 @@ def pretrain_encoder(
     :param gamma: c_k, the discount of the next-state distance
     :param steps: number of gradient steps (the paper uses 100k)
     :param batch_size: transitions per batch; the loss uses all ``batch_size^2`` pairs
-    :param learning_rate: learning rate of Adam
+    :param learning_rate: learning rate of Adam; 0 keeps the encoder at its initial weights (the sweep's
+        ``random_encoder`` control)
     :param target_update: EMA rate of the target encoder per step (0.05 in the authors' code)
     :param beta: weight of MICo's angular term
     :param terminal_mask: drop the next-state term for pairs touching a terminal transition (off in the paper)
