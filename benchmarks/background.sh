@@ -38,8 +38,9 @@ PROTOCOLS="paper12 ablations representations normalized controls"
 # are not paper12's and run here; on its other three datasets they are paper12's, copied by the commit loop
 REPR_OWN_BASELINES="td3bc,simsr_rs_ebs walker2d-medium-expert-v5"
 # one sweep per line: protocol, and where only some of its cells are this queue's, the variants and datasets
-QUEUE_1=("paper12" "ablations" "representations $OWN_REPR" "representations $REPR_OWN_BASELINES"
-         "normalized $OWN_NORM" "controls $OWN_CONTROLS")
+# controls comes first on worker 1: it is small (18 cells) and says whether the trained encoders beat a random one
+QUEUE_1=("controls $OWN_CONTROLS" "paper12" "ablations" "representations $OWN_REPR"
+         "representations $REPR_OWN_BASELINES" "normalized $OWN_NORM")
 QUEUE_2=("representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12" "ablations"
          "normalized $OWN_NORM" "controls $OWN_CONTROLS")
 

@@ -137,10 +137,16 @@ def coverage_markdown(records: list[dict[str, Any]]) -> list[str]:
     return [*lines, ""]
 
 
+def _is_version(entry: Any) -> bool:
+    """Whether a card (or one of its ``earlier`` entries) holds a digest and the sizes."""
+    return (isinstance(entry, dict) and isinstance(entry.get("sha256"), str)
+            and all(isinstance(entry.get(key), int) for key in ("transitions", "episodes")))
+
+
 def load_dataset_cards(results_root: str | os.PathLike, protocol: str) -> dict[str, dict[str, Any]]:
     """``{dataset: card}`` from the ``<results>/<protocol>/<dataset>/dataset.json`` the sweep writes
     (``sweep.record_dataset``); an unreadable card, or one without its digest and sizes, is left out (the section
-    then says the dataset has none).
+    then says the dataset has none), and so is an ``earlier`` entry without them.
     """
     cards = {}
     for path in sorted((pathlib.Path(results_root) / protocol).glob("*/dataset.json")):
@@ -148,43 +154,56 @@ def load_dataset_cards(results_root: str | os.PathLike, protocol: str) -> dict[s
             card = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError, OSError):
             continue
-        if (isinstance(card, dict) and isinstance(card.get("dataset"), str) and isinstance(card.get("sha256"), str)
-                and all(isinstance(card.get(key), int) for key in ("transitions", "episodes"))):
+        if _is_version(card) and isinstance(card.get("dataset"), str):
+            earlier = card.get("earlier")
+            card["earlier"] = [entry for entry in earlier if _is_version(entry)] if isinstance(earlier, list) else []
             cards[card["dataset"]] = card
     return cards
 
 
 def datasets_markdown(records: list[dict[str, Any]], cards: dict[str, dict[str, Any]]) -> list[str]:
-    """The data the cells trained on: each dataset's card beside the digests its cells recorded."""
+    """The data the cells trained on: each version of each dataset's file (its card and the card's ``earlier``
+    entries) with the number of cells that recorded its digest."""
     lines = ["## Datasets", "",
              "The files the sweep trained on (`<dataset>/dataset.json`, written by `benchmarks/sweep.py` when it finds "
              "or makes them): size, the data's own mean return as a D4RL-normalised score, and the SHA-256 of the "
              "arrays. Each cell records the digest of the file it ran on (`settings.dataset_sha256`; cells before "
-             "2026-12-17 07:40 UTC do not).", "",
-             "| dataset | transitions | episodes | data's normalised score | sha256 | cells on these bytes | on other "
-             "bytes | not recorded |", "|---|---|---|---|---|---|---|---|"]
-    other: list[str] = []
+             "2026-12-17 07:40 UTC do not). The same generator, policy file and seed give other bytes on another CPU "
+             "or MuJoCo release (rounding, which the rollouts amplify), so a dataset the sweep met on more than one "
+             "machine has more than one version: the card keeps the ones it replaced (`earlier`). The statistics pool "
+             "a dataset's cells over its versions, as draws of one data distribution; the versions' own scores show "
+             "how far apart they are.", "",
+             "| dataset | version | transitions | episodes | data's normalised score | sha256 | made with | cells |",
+             "|---|---|---|---|---|---|---|---|"]
+    unknown: list[str] = []
     for dataset in sorted({r["dataset"] for r in records} | set(cards)):
+        cells = [r for r in records if r["dataset"] == dataset]
+        digests = [(r.get("settings") or {}).get("dataset_sha256") for r in cells]
         card = cards.get(dataset)
-        digests = [(r.get("settings") or {}).get("dataset_sha256") for r in records if r["dataset"] == dataset]
-        recorded = [d for d in digests if d]
         if card is None:
-            lines.append(f"| {dataset} | no card | | | | | {len(recorded)} recorded | {len(digests) - len(recorded)} |")
+            recorded = sum(1 for d in digests if d)
+            lines.append(f"| {dataset} | no card | | | | | | {recorded} recorded, {len(digests) - recorded} not |")
             continue
-        differ = [r for r in records if r["dataset"] == dataset
-                  and (r.get("settings") or {}).get("dataset_sha256") not in (None, card["sha256"])]
-        other += [f"{r['dataset']}/{r['variant']}/seed{r['seed']}" for r in differ]
-        score = card.get("normalized_score")
-        lines.append(f"| {dataset} | {card['transitions']:,} | {card['episodes']:,} | "
-                     f"{'-' if score is None else f'{score:.1f}'} | `{card['sha256'][:12]}` | "
-                     f"{len(recorded) - len(differ)} | {len(differ)} | {len(digests) - len(recorded)} |")
-    if other:
-        lines += ["", f"**{len(other)} cell(s) ran on other bytes than the dataset's file now:** " + ", ".join(other)
-                  + ". Their scores are from other data; rerun them (`sweep.py --force`) or regenerate the file."]
+        versions = [card, *card.get("earlier", [])]
+        for k, version in enumerate(versions):
+            score = version.get("normalized_score")
+            made = version.get("versions") if isinstance(version.get("versions"), dict) else {}
+            made_with = ", ".join(part for part in (str(version.get("cpu") or ""), made.get("mujoco") and
+                                                    f"mujoco {made['mujoco']}") if part) or "-"
+            lines.append(f"| {dataset} | {'now' if k == 0 else 'earlier'} | {version['transitions']:,} | "
+                         f"{version['episodes']:,} | {'-' if not isinstance(score, (int, float)) else f'{score:.1f}'} | "
+                         f"`{version['sha256'][:12]}` | {made_with} | {digests.count(version['sha256'])} |")
+        if None in digests:
+            lines.append(f"| {dataset} | not recorded | | | | | | {digests.count(None)} |")
+        known = {version["sha256"] for version in versions}
+        unknown += [f"{r['dataset']}/{r['variant']}/seed{r['seed']}" for r, d in zip(cells, digests, strict=True)
+                    if d is not None and d not in known]
+    if unknown:
+        lines += ["", f"**{len(unknown)} cell(s) ran on bytes no card describes:** " + ", ".join(unknown)
+                  + ". Their data's score is not known; rerun them (`sweep.py --force`) to have it."]
     return [*lines, ""]
 
 
-# ----------------------------------------------------------------------------- per-dataset numbers
 def mean_and_standard_error(values: list[float]) -> tuple[float, float]:
     """Mean and standard error of the mean (``std(ddof=1) / sqrt(n)``; nan for one value)."""
     array = np.asarray(values, dtype=np.float64)

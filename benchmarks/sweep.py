@@ -562,22 +562,38 @@ def dataset_card(dataset_id: str, path: str | os.PathLike) -> dict[str, Any]:
 
 
 def record_dataset(out_root: str | os.PathLike, protocol: str, dataset_id: str, path: str | os.PathLike) -> str:
-    """Write ``<out>/<protocol>/<dataset>/dataset.json`` (:func:`dataset_card`) unless it already says the same.
+    """Write ``<out>/<protocol>/<dataset>/dataset.json`` (:func:`dataset_card` and the CPU it is recorded on) unless
+    it already says the same.
+
+    The same generator, policy file and seed give other bytes on another CPU or MuJoCo release (rounding, which the
+    rollouts amplify; :func:`sb3_bisim.data.generate.generator_versions`), so a sweep that moves between machines
+    meets more than one version of a dataset's file. The card describes the file found now and keeps each version it
+    replaced under ``earlier`` (newest first, one entry per digest), so that the report can count the cells of each.
 
     :return: what happened, for the log (a changed digest names both)
     """
     target = pathlib.Path(out_root) / protocol / dataset_key(dataset_id) / "dataset.json"
-    card = dataset_card(dataset_id, path)
+    card = {**dataset_card(dataset_id, path), "cpu": cpu_model()}
     try:
         old = json.loads(target.read_text())
     except (OSError, ValueError):
         old = None
+    versions: list[dict[str, Any]] = []
+    if isinstance(old, dict):
+        versions = [{key: value for key, value in old.items() if key != "earlier"}]
+        versions += [entry for entry in old.get("earlier") or [] if isinstance(entry, dict)]
+    earlier: list[dict[str, Any]] = []
+    for entry in versions:
+        if isinstance(entry.get("sha256"), str) and entry["sha256"] not in {card["sha256"], *(e["sha256"] for e in earlier)}:
+            earlier.append(entry)
+    if earlier:
+        card["earlier"] = earlier
     if old == card:
         return f"card {target} up to date"
     write_json_atomically(target, card)
     if isinstance(old, dict) and old.get("sha256") != card["sha256"]:
         return (f"card {target} replaced: the file's digest is {card['sha256'][:12]}, the card said "
-                f"{str(old.get('sha256'))[:12]} (the report flags cells of the old bytes)")
+                f"{str(old.get('sha256'))[:12]} (kept under 'earlier'; the report counts the cells of each)")
     return f"card {target} written"
 
 

@@ -128,31 +128,51 @@ def test_the_sweep_cards_its_dataset_and_the_report_checks_each_cells_digest(tin
     shutil.copytree(root / "results", results)
     cards = report.load_dataset_cards(results, "tiny")
     records = report.load_results(results, "tiny")
-    row = next(line for line in report.datasets_markdown(records, cards) if line.startswith("| hopper-random-v5"))
-    assert row.endswith(f"| `{card['sha256'][:12]}` | 4 | 0 | 0 |")
-    # a file with other bytes: the card is replaced and says so, and the report flags the four cells of the old bytes
+    rows = [line for line in report.datasets_markdown(records, cards) if line.startswith("| hopper-random-v5")]
+    assert rows == [f"| hopper-random-v5 | now | 2,000 | {card['episodes']:,} | {card['normalized_score']:.1f} | "
+                    f"`{card['sha256'][:12]}` | {sweep.cpu_model()}, mujoco {card['versions']['mujoco']} | 4 |"]
+    # a file with other bytes (another CPU's): the card describes it, keeps the old version under 'earlier' and says
+    # so, and the report counts the four cells on the old bytes there
     other = tmp_path / "other.hdf5"
     shutil.copy(data_path, other)
     with h5py.File(other, "a") as f:
         f["rewards"][0] += 1.0
     said = sweep.record_dataset(results, "tiny", "hopper-random-v5", other)
     assert "replaced" in said and card["sha256"][:12] in said
+    replaced = json.loads((results / "tiny" / "hopper-random-v5" / "dataset.json").read_text())
+    assert replaced["sha256"] == sweep.dataset_digest(other) != card["sha256"]
+    assert [entry["sha256"] for entry in replaced["earlier"]] == [card["sha256"]]
+    assert replaced["earlier"][0]["normalized_score"] == card["normalized_score"]
     lines = report.datasets_markdown(records, report.load_dataset_cards(results, "tiny"))
-    row = next(line for line in lines if line.startswith("| hopper-random-v5"))
-    assert row.endswith("| 0 | 4 | 0 |")
-    flagged = next(line for line in lines if line.startswith("**4 cell(s) ran on other bytes"))
-    assert "hopper-random-v5/td3bc/seed0" in flagged and "hopper-random-v5/simsr_rs_ebs/seed1" in flagged
-    # a card that is not one (no digest, or not JSON) is left out, and the row says so
-    (results / "tiny" / "hopper-random-v5" / "dataset.json").write_text(json.dumps({"dataset": "hopper-random-v5"}))
+    rows = [line for line in lines if line.startswith("| hopper-random-v5")]
+    assert [row.split(" | ")[1] for row in rows] == ["now", "earlier"]
+    assert rows[0].endswith(" | 0 |") and rows[1].endswith(" | 4 |") and card["sha256"][:12] in rows[1]
+    assert not any(line.startswith("**") for line in lines)  # every cell's bytes are described
+    # back on the first file: it is 'now' again and the other one 'earlier', one entry per digest
+    sweep.record_dataset(results, "tiny", "hopper-random-v5", data_path)
+    sweep.record_dataset(results, "tiny", "hopper-random-v5", other)
+    sweep.record_dataset(results, "tiny", "hopper-random-v5", data_path)
+    back = json.loads((results / "tiny" / "hopper-random-v5" / "dataset.json").read_text())
+    assert back["sha256"] == card["sha256"] and [e["sha256"] for e in back["earlier"]] == [replaced["sha256"]]
+    # a card that is not one (no digest, or not JSON) is left out, and the row says so; so is a malformed 'earlier'
+    card_file = results / "tiny" / "hopper-random-v5" / "dataset.json"
+    card_file.write_text(json.dumps({"dataset": "hopper-random-v5"}))
     assert report.load_dataset_cards(results, "tiny") == {}
     row = next(line for line in report.datasets_markdown(records, {}) if line.startswith("| hopper-random-v5"))
-    assert row == "| hopper-random-v5 | no card | | | | | 4 recorded | 0 |"
+    assert row == "| hopper-random-v5 | no card | | | | | | 4 recorded, 0 not |"
+    card_file.write_text(json.dumps({**back, "earlier": [{"sha256": 3}, "x"]}))
+    assert report.load_dataset_cards(results, "tiny")["hopper-random-v5"]["earlier"] == []
     sweep.record_dataset(results, "tiny", "hopper-random-v5", other)
-    # a cell that recorded no digest (before 2026-12-17) counts as not recorded
+    # a cell that recorded no digest (before 2026-12-17) counts as not recorded; one whose bytes no card describes
+    # is named
     del records[0]["settings"]["dataset_sha256"]
-    row = next(line for line in report.datasets_markdown(records, report.load_dataset_cards(results, "tiny"))
-               if line.startswith("| hopper-random-v5"))
-    assert row.endswith("| 0 | 3 | 1 |")
+    records[1]["settings"]["dataset_sha256"] = "f" * 64
+    lines = report.datasets_markdown(records, report.load_dataset_cards(results, "tiny"))
+    rows = [line for line in lines if line.startswith("| hopper-random-v5")]
+    assert [row.split(" | ")[1] for row in rows] == ["now", "earlier", "not recorded"]
+    assert [row.rsplit(" | ", 1)[1] for row in rows] == ["0 |", "2 |", "1 |"]
+    flagged = next(line for line in lines if line.startswith("**1 cell(s) ran on bytes no card describes"))
+    assert f"hopper-random-v5/{records[1]['variant']}/seed{records[1]['seed']}" in flagged
     assert "## Datasets" in report.markdown(records, "tiny", report.compute_statistics(records, reps=50),
                                             report.load_dataset_cards(results, "tiny"))
 
