@@ -19,7 +19,8 @@
 # protocol can take from another (--reuse-only), regenerates the reports without plots and commits the finished
 # cells by pathspec under the lock /tmp/git.lock (take the same lock for a commit of your own while it runs).
 # Datasets are generated on first use into $SB3_BISIM_DATA (default ~/.sb3_bisim/datasets) with mujoco 4.0.1, the
-# version the committed cells record, so a regenerated file has the bytes the earlier cells trained on.
+# version the committed cells record; a file made on another CPU still has other bytes (rounding), which the
+# dataset cards keep apart (sweep.record_dataset).
 set -euo pipefail
 MAIN="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 WORK="${SWEEP_WORK:-$(dirname "$MAIN")}"
