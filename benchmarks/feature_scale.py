@@ -6,10 +6,16 @@ so their norm is free; MICo's distance is the features' own norms and angle, reg
 pretrains each variant's encoder on one dataset (the sweep's settings: the variant's pretraining arguments, batch
 256, seed 0) and prints, over ``--states`` dataset states, the features' mean and largest L2 norm, the mean and
 largest per-dimension std, the share of dimensions that are zero on every state, and the effective dimension; the
-raw states (after TD3+BC's normalisation) for comparison.
+raw states (after TD3+BC's normalisation) for comparison. A linear probe says what the features keep: the held-out R^2
+of a ridge regression of the normalised state (mean and lowest over its dimensions) and of the behaviour action (mean
+over its dimensions) on them (:func:`linear_probe`). Variant ``random_encoder`` is simsr_rs_ebs's encoder at its
+initial weights (pretraining at learning rate 0), so ``--variants simsr_rs_ebs,random_encoder`` sets the trained
+encoder against its own start.
 
     OMP_NUM_THREADS=1 python benchmarks/feature_scale.py --dataset halfcheetah-medium-replay-v5 --size 200000 \\
         --variants simsr_rs_ebs,mico,mico_ebs --steps 10000 --json benchmarks/results/feature_scale.json
+    OMP_NUM_THREADS=1 python benchmarks/feature_scale.py --dataset walker2d-expert-v5 \
+        --variants simsr_rs_ebs,random_encoder --json benchmarks/results/feature_probe_walker2d-expert.json
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from sweep import cpu_model, dataset_digest
 
 from sb3_bisim import load_dataset, pretrain_encoder
 from sb3_bisim.data.generate import make_dataset
@@ -36,6 +43,31 @@ def feature_stats(features: np.ndarray) -> dict[str, float]:
     return {"mean_norm": float(norms.mean()), "max_norm": float(norms.max()), "mean_dim_std": float(std.mean()),
             "max_dim_std": float(std.max()), "dead_dims": float(np.mean(np.all(features == 0, axis=0))),
             "mean_abs": float(np.abs(features).mean()), "dims": int(features.shape[1])}
+
+
+def linear_probe(features: np.ndarray, targets: np.ndarray, ridge: float = 1e-3) -> np.ndarray:
+    """Per target column, the R^2 on the second half of the rows of a ridge regression (with an intercept) fitted on
+    the first half: 1 where the features determine the target linearly, about 0 where they say nothing of it.
+
+    :param features: ``(N, d)`` inputs
+    :param targets: ``(N, k)`` outputs
+    :param ridge: the penalty on the weights (not on the intercept)
+    :return: ``(k,)`` held-out R^2
+    """
+    x = np.c_[np.asarray(features, dtype=np.float64), np.ones(len(features))]
+    y = np.asarray(targets, dtype=np.float64).reshape(len(targets), -1)
+    half = len(x) // 2
+    penalty = ridge * np.eye(x.shape[1])
+    penalty[-1, -1] = 0.0
+    weights = np.linalg.solve(x[:half].T @ x[:half] + penalty, x[:half].T @ y[:half])
+    residual = y[half:] - x[half:] @ weights
+    return 1.0 - residual.var(axis=0) / np.maximum(y[half:].var(axis=0), 1e-12)
+
+
+def probe_stats(features: np.ndarray, states: np.ndarray, actions: np.ndarray) -> dict[str, float]:
+    """:func:`linear_probe` of the normalised states and the actions: their mean R^2 and the state's lowest."""
+    state, action = linear_probe(features, states), linear_probe(features, actions)
+    return {"state_r2": float(state.mean()), "state_r2_min": float(state.min()), "action_r2": float(action.mean())}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -55,12 +87,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = np.random.default_rng(0).choice(len(data), size=min(args.states, len(data)), replace=False)
     mean, std = data.observation_stats(1e-3)
     states = (data.observations[rows] - mean) / std
-    results: dict[str, Any] = {"raw_states_normalised": feature_stats(states)}
-    print(f"{'input':<16} {'mean |z|':>9} {'max |z|':>9} {'mean std':>9} {'max std':>9} {'dead':>6} {'srank':>6}")
+    actions = data.actions[rows]
+    results: dict[str, Any] = {"raw_states_normalised": {**feature_stats(states), **probe_stats(states, states, actions)}}
+    print(f"{'input':<16} {'mean |z|':>9} {'max |z|':>9} {'mean std':>9} {'max std':>9} {'dead':>6} {'srank':>6} "
+          f"{'state R2':>9} {'min':>6} {'act R2':>7}")
 
     def show(name: str, stats: dict[str, float]) -> None:
         print(f"{name:<16} {stats['mean_norm']:9.3g} {stats['max_norm']:9.3g} {stats['mean_dim_std']:9.3g} "
-              f"{stats['max_dim_std']:9.3g} {stats['dead_dims']:6.2f} {stats.get('effective_dim', float('nan')):6.0f}")
+              f"{stats['max_dim_std']:9.3g} {stats['dead_dims']:6.2f} {stats.get('effective_dim', float('nan')):6.0f} "
+              f"{stats['state_r2']:9.3f} {stats['state_r2_min']:6.3f} {stats['action_r2']:7.3f}")
 
     show("raw (normalised)", results["raw_states_normalised"])
     for name in args.variants.split(","):
@@ -69,12 +104,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         encoder = pretrain_encoder(data, steps=args.steps, seed=args.seed, device="cpu", **settings)
         with th.no_grad():
             features = encoder(th.as_tensor(data.observations[rows], dtype=th.float32)).numpy()
-        stats = feature_stats(features)
+        stats = {**feature_stats(features), **probe_stats(features, states, actions)}
         stats.update(effective_dim=float(effective_dimension(th.as_tensor(features))),
                      pretrain_s=time.perf_counter() - start, settings=settings)
         results[name] = stats
         show(name, stats)
-    record = {"dataset": str(path), "steps": args.steps, "seed": args.seed, "states": len(rows), "results": results}
+    # the file's digest and the CPU: another CPU makes the same dataset with other bytes (sweep.record_dataset)
+    record = {"dataset": str(path), "dataset_sha256": dataset_digest(path), "cpu": cpu_model(), "steps": args.steps,
+              "seed": args.seed, "states": len(rows), "results": results}
     if args.json:
         write_json_atomically(args.json, record)
     return record
