@@ -188,8 +188,9 @@ def datasets_markdown(records: list[dict[str, Any]], cards: dict[str, dict[str, 
         for k, version in enumerate(versions):
             score = version.get("normalized_score")
             made = version.get("versions") if isinstance(version.get("versions"), dict) else {}
-            made_with = ", ".join(part for part in (str(version.get("cpu") or ""), made.get("mujoco") and
-                                                    f"mujoco {made['mujoco']}") if part) or "-"
+            parts = [str(version["cpu"])] if version.get("cpu") else []
+            parts += [f"mujoco {made['mujoco']}"] if made.get("mujoco") else []
+            made_with = ", ".join(parts) or "-"
             lines.append(f"| {dataset} | {'now' if k == 0 else 'earlier'} | {version['transitions']:,} | "
                          f"{version['episodes']:,} | {'-' if not isinstance(score, (int, float)) else f'{score:.1f}'} | "
                          f"`{version['sha256'][:12]}` | {made_with} | {digests.count(version['sha256'])} |")
