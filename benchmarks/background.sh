@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The long sweeps (paper12, ablations, representations, normalized, controls) in the background on one machine, resumable
+# The long sweeps (paper12, ablations, representations, normalized, controls, horizon) in the background on one machine, resumable
 # across sessions: a session's processes end with it, and a new session may start on a bare machine.
 #
 #   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; 1.6 min when bare)
@@ -34,16 +34,17 @@ OWN_REPR="curl,driml,homer,inverse,simsr_full,mico_dyn,mico_dyn_mean"
 OWN_NORM="mico_norm,mico_ebs_norm,simsr_rs_ebs_norm"
 OWN_CONTROLS="random_encoder"
 # every protocol the background sweeps run, in the order the status and the commits list them
-PROTOCOLS="paper12 ablations representations normalized controls"
+PROTOCOLS="paper12 ablations representations normalized controls horizon"
 # representations' walker2d-medium-expert has 200k transitions (paper12's 400k), so its td3bc and simsr_rs_ebs cells
 # are not paper12's and run here; on its other three datasets they are paper12's, copied by the commit loop
 REPR_OWN_BASELINES="td3bc,simsr_rs_ebs walker2d-medium-expert-v5"
 # one sweep per line: protocol, and where only some of its cells are this queue's, the variants and datasets
-# controls comes first on worker 1: it is small (18 cells) and says whether the trained encoders beat a random one
-QUEUE_1=("controls $OWN_CONTROLS" "paper12" "ablations" "representations $OWN_REPR"
+# controls comes first on worker 1: it is small (18 cells) and says whether the trained encoders beat a random one;
+# then horizon (12 cells, 4x paper12's TD3+BC steps): whether the expert datasets' gap to TD3BC closes with training
+QUEUE_1=("controls $OWN_CONTROLS" "horizon" "paper12" "ablations" "representations $OWN_REPR"
          "representations $REPR_OWN_BASELINES" "normalized $OWN_NORM")
 QUEUE_2=("representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12" "ablations"
-         "normalized $OWN_NORM" "controls $OWN_CONTROLS")
+         "normalized $OWN_NORM" "controls $OWN_CONTROLS" "horizon")
 
 setup() {
   mkdir -p "$LOGS"
@@ -106,6 +107,7 @@ commit_once() {
   write_status benchmarks/results/sweep_status.md || echo "status file failed"
   local paths=(benchmarks/results/sweep benchmarks/results/paper12 benchmarks/results/ablations
                benchmarks/results/representations benchmarks/results/normalized benchmarks/results/controls
+               benchmarks/results/horizon
                benchmarks/results/sweep_status.md)
   local existing=() p
   for p in "${paths[@]}"; do [ -e "$p" ] && existing+=("$p"); done

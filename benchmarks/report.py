@@ -19,7 +19,7 @@ Reads ``<results>/<protocol>/<dataset>/<variant>/seed<k>.json`` (written by ``be
 - ``curves_<dataset>.png``: normalised score against TD3+BC steps, mean +- standard error over seeds, per variant;
 - ``diagnostics_<dataset>.png``: effective dimension (srank) and bisimulation residual against pretraining steps.
 
-    python benchmarks/report.py [--protocol mini|paper12|ablations|representations|normalized|controls]
+    python benchmarks/report.py [--protocol mini|paper12|ablations|representations|normalized|controls|horizon]
                                 [--results benchmarks/results/sweep] [--out DIR]
     python benchmarks/report.py --protocol paper12 --since 2026-12-17T10:37   # the cells finished since, a line each
 """

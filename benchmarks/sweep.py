@@ -28,7 +28,8 @@ Protocols (``PROTOCOLS``): ``mini`` (the default: 42 cells of 5 to 14 min
 each (mean 9.5 min over the 42 cells run two at a time on 2 cores), 6.7 core-hours: about 3.4 hours on 2 cores;
 it resumes cell by cell, and inside a cell from its last checkpoint), ``paper12`` (the paper's twelve datasets,
 shortened), ``ablations``, ``representations`` (the baselines on four datasets), ``normalized`` (the ``_norm``
-variants), ``controls`` (``random_encoder``: TD3BC on an untrained frozen encoder), ``full`` (the paper's) and
+variants), ``controls`` (``random_encoder``: TD3BC on an untrained frozen encoder), ``horizon`` (SimSR+RS+EBS and
+TD3BC on the two expert datasets for 200k TD3+BC steps), ``full`` (the paper's) and
 ``tiny`` (tests); ``--dry-run`` lists a protocol's cells and their cost.
 A cell that another protocol ran with the same settings is copied (``reused_from``), not rerun; ``--reuse-only``
 copies those and runs nothing. Datasets whose behaviour policy is not bundled yet are reported and skipped.
@@ -214,6 +215,12 @@ PROTOCOLS: dict[str, Protocol] = {
                          checkpoint_every=10_000, final_eval_episodes=10,
                          variants=("random_encoder", "simsr_rs_ebs", "td3bc"),
                          dataset_sizes=tuple((f"{env}-medium-expert-v5", 400_000) for env in _ENVS)),
+    "horizon": Protocol("horizon", ("walker2d-expert-v5", "halfcheetah-expert-v5"), (0, 1, 2), 200_000, 10_000,
+                        200_000, 10_000, 5, 500,
+                        note="not the paper's: paper12's cells on the two expert datasets where SimSR+RS+EBS fell "
+                        "farthest below TD3BC, trained 4x longer (200k TD3+BC steps; the paper's are 1M), to tell a "
+                        "slow start from a lasting gap; 5 evaluation episodes every 10k steps and 10 at the end",
+                        checkpoint_every=10_000, final_eval_episodes=10, variants=("simsr_rs_ebs", "td3bc")),
     # the pixel half: DrQ+BC cells (sb3_bisim.variants.PIXEL_VARIANTS); seconds_per_step from PIXELS.md's
     # measurements here (one thread, batch 256, 64 px) and from a smoke cell (32 px, batch 32, widths 64)
     "pixels": Protocol("pixels", _PIXELS8, (0, 1, 2), 100_000, 100_000, 550_000, 50_000, 10, 10_000,

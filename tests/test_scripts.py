@@ -104,9 +104,10 @@ def test_background_estimate_reads_each_dry_run_and_adds_them_up(tmp_path: Path)
                             text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
-    # the six queue lines of worker 2, then the sum
-    assert len(lines) == 7 and lines[-1] == "in all: 9 core-hours (cells running now count as left)"
+    # the seven queue lines of worker 2, then the sum
+    assert len(lines) == 8 and lines[-1] == "in all: 10.5 core-hours (cells running now count as left)"
     assert lines[5] == "controls random_encoder: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    assert lines[6] == "horizon (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
     assert lines[2] == "paper12 (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
     # status-file: the same estimate in a markdown file written whole (no temp file left beside it)
     status = tmp_path / "status.md"
@@ -114,6 +115,6 @@ def test_background_estimate_reads_each_dry_run_and_adds_them_up(tmp_path: Path)
                             capture_output=True, text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
     text = status.read_text()
-    assert text.startswith("# The background sweeps\n") and "- in all: 9 core-hours" in text
+    assert text.startswith("# The background sweeps\n") and "- in all: 10.5 core-hours" in text
     assert "- paper12 (all variants): 5 cells to run: 1.5 core-hours" in text and "Cells finished in the last 12" in text
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("status.md")] == ["status.md"]
