@@ -233,6 +233,54 @@ def score_markdown(records: list[dict[str, Any]]) -> list[str]:
     return [*lines, ""]
 
 
+#: the TD3+BC steps of paper12's cells: a protocol trained longer gets its scores at each multiple of this
+HORIZON_STEP = 50_000
+
+
+def score_at_step(record: dict[str, Any], step: int) -> float | None:
+    """The normalised score of the evaluation at TD3+BC ``step`` (None if the cell has no evaluation there)."""
+    evaluations = record.get("eval") or {}
+    for at, score in zip(evaluations.get("steps") or (), evaluations.get("normalized_scores") or ()):
+        if at == step:
+            return float(score)
+    return None
+
+
+def horizon_markdown(records: list[dict[str, Any]], every: int = HORIZON_STEP) -> list[str]:
+    """Mean ± SE (seeds) of each variant's score at every multiple of ``every`` TD3+BC steps, and each variant's
+    paired difference there to TD3BC (or to the first variant): whether a gap at paper12's 50k steps closes with
+    more training.
+    Empty when no cell was evaluated past ``every`` steps."""
+    steps = sorted({int(at) for r in records for at in (r.get("eval") or {}).get("steps") or () if at % every == 0})
+    if len(steps) < 2:
+        return []
+    variants = _variants(records)
+    header = "| dataset | variant | " + " | ".join(f"{at // 1000}k" for at in steps) + " |"
+    lines = [f"## Score against TD3+BC steps (every {every // 1000}k)", "",
+             f"Mean ± SE (seeds) of the normalised score at each multiple of {every:,} TD3+BC steps, in the same runs "
+             "(the last column is the final evaluation, over more episodes than the others). A difference row is "
+             "paired over the seeds where both variants have that evaluation, against TD3BC.", "",
+             header, "|---|---|" + "---|" * len(steps)]
+    for dataset in sorted({r["dataset"] for r in records}):
+        here = [r for r in records if r["dataset"] == dataset]
+        present = [v for v in variants if any(r["variant"] == v for r in here)]
+        for variant in present:
+            row = []
+            for at in steps:
+                values = [v for r in here if r["variant"] == variant
+                          for v in [score_at_step(r, at)] if v is not None]
+                row.append(_fmt(*mean_and_standard_error(values), len(values)) if values else "-")
+            lines.append(f"| {dataset} | {variant} | " + " | ".join(row) + " |")
+        base = "td3bc" if "td3bc" in present else present[0]
+        for a in (v for v in present if v != base):
+            row = []
+            for at in steps:
+                diffs = paired_differences(here, a, base, value=lambda r, at=at: score_at_step(r, at))
+                row.append(_fmt(*mean_and_standard_error(diffs), len(diffs)) if diffs else "-")
+            lines.append(f"| {dataset} | {a} - {base} | " + " | ".join(row) + " |")
+    return [*lines, ""]
+
+
 # ----------------------------------------------------------------------------- rliable
 def _rliable() -> tuple[Any, Any]:
     """``rliable.library`` and ``rliable.metrics``, or a :class:`ReportError` saying how to install them."""
@@ -883,7 +931,7 @@ def markdown(records: list[dict[str, Any]], protocol: str, statistics: dict[str,
                           f"--protocol {protocol}` (it resumes cell by cell), then this report again.", ""])
     statistics = statistics or compute_statistics(records)
     lines += ["## Cells", "", *coverage_markdown(records), *(datasets_markdown(records, cards) if cards else []),
-              "## Final normalised score per dataset", "", *score_markdown(records)]
+              "## Final normalised score per dataset", "", *score_markdown(records), *horizon_markdown(records)]
     lines += statistics_markdown(statistics)
     lines += [*paper_figures_markdown(), *claims_markdown(records), *robustness_markdown(records),
               *per_dataset_claims_markdown(records), *ablations_markdown(records)]

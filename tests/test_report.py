@@ -380,3 +380,34 @@ def test_the_robustness_check_puts_the_claims_on_the_mean_of_the_last_three_eval
     text = report.markdown(records, "p", report.compute_statistics(records, reps=50))
     assert text.index("## The paper's claims against") < text.index("## The claims on the mean of the last") < text.index(
         "## The paper's claims beside ours")
+
+
+def test_a_longer_protocol_gets_its_scores_and_paired_gaps_at_each_50k_steps(tmp_path) -> None:
+    # simsr_rs_ebs starts slowly (0 at 50k) and catches up by 150k; td3bc is level from 50k; seed 2 of td3bc lacks
+    # its 100k evaluation, so that column pairs two seeds only
+    steps = [50_000, 100_000, 150_000, 160_000]
+    records = []
+    for seed in (0, 1, 2):
+        for variant, curve in (("simsr_rs_ebs", [0.0, 40.0 + seed, 80.0 + seed, 90.0]),
+                               ("td3bc", [80.0 + 2 * seed, 85.0, 85.0, 88.0])):
+            record = write_cell(tmp_path, _protocol(["simsr_rs_ebs", "td3bc"]), "a-expert-v5", variant, seed, curve[-1])
+            record["eval"] = {"steps": list(steps), "normalized_scores": list(curve)}
+            if variant == "td3bc" and seed == 2:
+                del record["eval"]["steps"][1], record["eval"]["normalized_scores"][1]
+            records.append(record)
+    assert report.score_at_step(records[0], 100_000) == 40.0 and report.score_at_step(records[5], 100_000) is None
+    lines = report.horizon_markdown(records)
+    assert lines[0] == "## Score against TD3+BC steps (every 50k)"
+    header = next(line for line in lines if line.startswith("| dataset |"))
+    assert header == "| dataset | variant | 50k | 100k | 150k |"  # 160k is not a multiple of 50k
+    rows = {line.split(" | ")[1]: line for line in lines if line.startswith("| a-expert-v5 |")}
+    assert rows["simsr_rs_ebs"] == "| a-expert-v5 | simsr_rs_ebs | 0.0 ± 0.0 (3) | 41.0 ± 0.6 (3) | 81.0 ± 0.6 (3) |"
+    assert rows["td3bc"] == "| a-expert-v5 | td3bc | 82.0 ± 1.2 (3) | 85.0 ± 0.0 (2) | 85.0 ± 0.0 (3) |"
+    # paired: 50k: -80, -82, -84; 100k: seeds 0-1 only, -45, -44; 150k: -5, -4, -3
+    gap = rows["simsr_rs_ebs - td3bc"]
+    assert gap == "| a-expert-v5 | simsr_rs_ebs - td3bc | -82.0 ± 1.2 (3) | -44.5 ± 0.5 (2) | -4.0 ± 0.6 (3) |"
+    # a protocol that stops at 50k (paper12) has no such section, and the report places it after the final scores
+    short = [dict(r, eval={"steps": [10_000, 50_000], "normalized_scores": [1.0, 2.0]}) for r in records]
+    assert report.horizon_markdown(short) == []
+    text = report.markdown(records, "p", report.compute_statistics(records, reps=50))
+    assert text.index("## Final normalised score") < text.index("## Score against TD3+BC steps") < text.index("## IQM")
