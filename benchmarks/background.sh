@@ -38,10 +38,16 @@ PROTOCOLS="paper12 ablations representations normalized controls horizon"
 # representations' walker2d-medium-expert has 200k transitions (paper12's 400k), so its td3bc and simsr_rs_ebs cells
 # are not paper12's and run here; on its other three datasets they are paper12's, copied by the commit loop
 REPR_OWN_BASELINES="td3bc,simsr_rs_ebs walker2d-medium-expert-v5"
-# one sweep per line: protocol, and where only some of its cells are this queue's, the variants and datasets
+# paper12's main claim (SimSR+RS+EBS at or above TD3BC), whose seeds 1-2 also complete the controls' pairs
+MAIN_PAIR="simsr_rs_ebs,td3bc"
+# one sweep per line: protocol, and where only some of its cells are this queue's, the variants, datasets and seeds
+# ("-": the protocol's own)
 # controls comes first on worker 1: it is small (18 cells) and says whether the trained encoders beat a random one;
-# then horizon (12 cells, 4x paper12's TD3+BC steps): whether the expert datasets' gap to TD3BC closes with training
-QUEUE_1=("controls $OWN_CONTROLS" "horizon" "paper12" "ablations" "representations $OWN_REPR"
+# then horizon's seed 0 (4 cells, 4x paper12's TD3+BC steps): whether the expert datasets' gap to TD3BC closes with
+# training; then paper12's main pair, horizon's other seeds and the rest. (The estimate reads QUEUE_2, whose lines
+# do not overlap.)
+QUEUE_1=("controls $OWN_CONTROLS" "horizon - - 0" "paper12 $MAIN_PAIR" "horizon" "paper12" "ablations"
+         "representations $OWN_REPR"
          "representations $REPR_OWN_BASELINES" "normalized $OWN_NORM")
 QUEUE_2=("representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12" "ablations"
          "normalized $OWN_NORM" "controls $OWN_CONTROLS" "horizon")
@@ -60,15 +66,18 @@ setup() {
 }
 
 worker() {  # worker K: its queue, one sweep after another, from its worktree at main's HEAD
-  local k="$1" wt="$WORK/sweep-wt$1" line protocol variants datasets
+  local k="$1" wt="$WORK/sweep-wt$1" line protocol variants datasets seeds
   git -C "$wt" checkout --quiet --detach "$(git -C "$MAIN" rev-parse HEAD)"
   local -n queue="QUEUE_$k"
   for line in "${queue[@]}"; do
-    read -r protocol variants datasets <<<"$line"
-    echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$wt" rev-parse --short HEAD): $protocol ${variants:-} ${datasets:-}"
+    read -r protocol variants datasets seeds <<<"$line"
+    [ "$variants" = "-" ] && variants=""
+    [ "$datasets" = "-" ] && datasets=""
+    echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$wt" rev-parse --short HEAD): $protocol ${variants:-} ${datasets:-}" \
+      "${seeds:+seeds $seeds}"
     (cd "$wt" && OMP_NUM_THREADS=1 PYTHONPATH="$wt" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" \
-      ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} --out "$OUT" --nice 19 \
-      --d3rlpy-python "$D3RLPY/bin/python") || true
+      ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} ${seeds:+--seeds "$seeds"} \
+      --out "$OUT" --nice 19 --d3rlpy-python "$D3RLPY/bin/python") || true
   done
   echo "=== $(date -u +%FT%TZ) worker $k: queue done"
 }

@@ -118,3 +118,24 @@ def test_background_estimate_reads_each_dry_run_and_adds_them_up(tmp_path: Path)
     assert text.startswith("# The background sweeps\n") and "- in all: 10.5 core-hours" in text
     assert "- paper12 (all variants): 5 cells to run: 1.5 core-hours" in text and "Cells finished in the last 12" in text
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("status.md")] == ["status.md"]
+
+
+def test_background_worker_runs_its_queue_lines_with_their_variants_datasets_and_seeds(tmp_path: Path) -> None:
+    # worker 1 against a stand-in python that records each sweep's arguments, in a shared clone as its worktree
+    calls = tmp_path / "calls.txt"
+    fake = tmp_path / "sweepvenv" / "bin" / "python"
+    fake.parent.mkdir(parents=True)
+    fake.write_text(f"#!/bin/sh\necho \"$*\" >> {calls}\n")
+    fake.chmod(0o755)
+    subprocess.run(["git", "clone", "--quiet", "--shared", "--no-checkout", str(ROOT), str(tmp_path / "sweep-wt1")],
+                   check=True)
+    result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "worker", "1"], capture_output=True,
+                            text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
+    assert result.returncode == 0, result.stderr
+    runs = [line.split(" --out ")[0] for line in calls.read_text().splitlines()]
+    assert runs[0] == "benchmarks/sweep.py --protocol controls --variants random_encoder"
+    # "-" stands for the protocol's own variants and datasets
+    assert runs[1] == "benchmarks/sweep.py --protocol horizon --seeds 0"
+    assert runs[2] == "benchmarks/sweep.py --protocol paper12 --variants simsr_rs_ebs,td3bc"
+    assert runs[3:5] == ["benchmarks/sweep.py --protocol horizon", "benchmarks/sweep.py --protocol paper12"]
+    assert "=== " in result.stdout and "horizon" in result.stdout and "seeds 0" in result.stdout
