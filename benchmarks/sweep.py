@@ -2,8 +2,9 @@
 
 Each cell trains one variant on one dataset with one seed and writes one JSON file,
 ``<out>/<protocol>/<dataset>/<variant>/seed<k>.json`` (atomically: a temporary name renamed into place): the final
-normalised score, the evaluation curve, the effective-dimension and residual curves of the pretraining, the wall
-time, the settings and the package versions. A rerun skips the cells whose file exists, so an interrupted sweep goes
+normalised score, the evaluation curve, the effective-dimension and residual curves of the pretraining, TD3BC's
+training values (``train_curves``: bc_loss, q_mean, lambda, the losses), the wall time, the settings and the package
+versions. A rerun skips the cells whose file exists, so an interrupted sweep goes
 on where it stopped. ``benchmarks/report.py`` turns the files into a table and plots.
 
 Variants (``VARIANTS``): ``td3bc`` (TD3+BC on raw states), ``simsr`` (expectile 0.5, raw rewards, c_r = 1),
@@ -41,6 +42,7 @@ copies those and runs nothing. Datasets whose behaviour policy is not bundled ye
 from __future__ import annotations
 
 import argparse
+import csv
 import ctypes
 import dataclasses
 import hashlib
@@ -394,12 +396,46 @@ def train_config(cell: Cell) -> TrainConfig:
                        algo="drqbc" if variant.backend == "drqbc" else "td3bc")
 
 
+#: at most this many rows of a cell's training values are kept in its record (evenly spaced; the last always)
+TRAIN_CURVE_ROWS = 200
+#: ``train/*`` columns that describe the schedule, not the training
+_SCHEDULE_COLUMNS = ("train/learning_rate", "train/n_updates")
+
+
+def train_curves(progress: pathlib.Path, max_rows: int = TRAIN_CURVE_ROWS) -> dict[str, list[float]]:
+    """The training values of a run's SB3 ``progress.csv`` against its steps, for the cell's record (the run folder
+    is removed when the cell is done): ``{"steps": [...], "bc_loss": [...], "q_mean": [...], ...}``, one entry per
+    ``train/*`` column but the schedule's, 6 significant digits.
+
+    Each row is SB3's mean over the updates since the previous dump (the log interval's and each evaluation's, so a
+    step can appear twice); a row without training values is skipped, and a column missing from a row holds None.
+    More than ``max_rows`` rows are thinned evenly, keeping the first and the last. No file: ``{}``.
+    """
+    try:
+        with open(progress, newline="") as file:
+            rows = list(csv.DictReader(file))
+    except FileNotFoundError:
+        return {}
+    columns = sorted({c for row in rows for c in row if c and c.startswith("train/") and c not in _SCHEDULE_COLUMNS})
+    rows = [r for r in rows if r.get("time/total_timesteps") and any(r.get(c) for c in columns)]
+    if len(rows) > max_rows:
+        picks = np.unique(np.linspace(0, len(rows) - 1, max_rows).round().astype(int))
+        rows = [rows[i] for i in picks]
+    curves: dict[str, list[Any]] = {"steps": [int(float(r["time/total_timesteps"])) for r in rows]}
+    for column in columns:
+        curves[column.removeprefix("train/")] = [float(f"{float(r[column]):.6g}") if r.get(column) else None
+                                                  for r in rows]
+    return curves
+
+
 def _run_sb3_bisim(cell: Cell) -> dict[str, Any]:
     config = train_config(cell)
     # a cell interrupted mid-way resumes from its checkpoint, bit-identically (sb3_bisim.experiment)
     result = run_train(config, run_folder(cell))
     record: dict[str, Any] = {"eval": result.evaluations, "pretrain_settings": config.pretrain, **result.diagnostics,
-                              "td3bc_wall_time_s": result.wall_time_s}
+                              "td3bc_wall_time_s": result.wall_time_s,
+                              # bc_loss, q_mean, lambda, ...: what the final score alone cannot say
+                              "train_curves": train_curves(run_folder(cell) / "progress.csv")}
     if config.pretrain is not None:
         record["pretrain_wall_time_s"] = result.pretrain_wall_time_s
     if config.pretrain is None or result.pretrain_wall_time_s is not None:

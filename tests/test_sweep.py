@@ -62,6 +62,11 @@ def test_tiny_sweep_writes_one_file_per_cell(tiny_sweep: tuple[pathlib.Path, dic
         assert record["cpu"] == sweep.cpu_model() != ""  # where it ran: rounding differs between CPUs
         assert record["cpu_time_s"] > 0
         assert record["settings"]["dataset_sha256"] == sweep.dataset_digest(record["settings"]["dataset_path"])
+        # TD3BC's training values outlive the run folder: the rows of each dump (the evaluations' at 25 and 50 too)
+        curves = record["train_curves"]
+        assert curves["steps"][0] == 25 and curves["steps"][-1] == 50 and curves["steps"] == sorted(curves["steps"])
+        assert {"bc_loss", "q_mean", "lambda", "critic_loss", "actor_loss"} <= set(curves)
+        assert all(math.isfinite(v) for v in curves["bc_loss"] + curves["q_mean"]) and curves["lambda"][0] > 0
         if record["variant"] == "simsr_rs_ebs":  # pretraining curves: start, 25, 50
             assert record["effective_dim"]["steps"] == [0, 25, 50]
             assert len(record["residual_mean"]["values"]) == 3
@@ -542,3 +547,18 @@ def test_cost_estimate_scales_each_variants_seconds_per_step(tmp_path: pathlib.P
     # mico_norm at mico's 2 s per step over 50 steps, td3bc at 1 s per step over 40
     assert hours * 3600 == pytest.approx(2.0 * 50 + 1.0 * 40)
     assert "from 3 finished cells" in basis
+
+
+def test_train_curves_keep_the_training_columns_by_step_and_thin_long_runs(tmp_path: pathlib.Path) -> None:
+    progress = tmp_path / "progress.csv"
+    lines = ["time/total_timesteps,train/bc_loss,train/q_mean,train/learning_rate,eval/normalized_score"]
+    lines += [f"{1000 * k},{1 / k:.10f},{10 * k},0.0003," for k in range(1, 11)]
+    lines.insert(3, "2000,,,,55.5")  # an evaluation's own dump: no training values
+    progress.write_text("\n".join(lines) + "\n")
+    curves = sweep.train_curves(progress)
+    assert set(curves) == {"steps", "bc_loss", "q_mean"}  # no schedule or evaluation columns
+    assert curves["steps"] == [1000 * k for k in range(1, 11)]
+    assert curves["bc_loss"][2] == 0.333333 and curves["q_mean"][-1] == 100.0  # 6 significant digits
+    thin = sweep.train_curves(progress, max_rows=4)
+    assert thin["steps"] == [1000, 4000, 7000, 10000] and thin["q_mean"] == [10.0, 40.0, 70.0, 100.0]
+    assert sweep.train_curves(tmp_path / "missing.csv") == {}
