@@ -46,7 +46,9 @@ MAIN_PAIR="simsr_rs_ebs,td3bc"
 # then horizon's seed 0 (4 cells, 4x paper12's TD3+BC steps): whether the expert datasets' gap to TD3BC closes with
 # training; then paper12's main pair, horizon's other seeds and the rest. (The estimate reads QUEUE_2, whose lines
 # do not overlap.)
-QUEUE_1=("controls $OWN_CONTROLS" "horizon - - 0" "paper12 $MAIN_PAIR" "horizon" "paper12" "ablations"
+# normalized's walker2d-expert cells (added later) follow horizon's seed 0: standardised features there
+QUEUE_1=("controls $OWN_CONTROLS" "horizon - - 0" "normalized simsr_rs_ebs_norm walker2d-expert-v5"
+         "paper12 $MAIN_PAIR" "horizon" "paper12" "ablations"
          "representations $OWN_REPR"
          "representations $REPR_OWN_BASELINES" "normalized $OWN_NORM")
 QUEUE_2=("representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12" "ablations"

@@ -200,11 +200,13 @@ PROTOCOLS: dict[str, Protocol] = {
                                 # not the paper's: mico_dyn's fix, where mico_dyn diverged
                                 extra=(("mico_dyn_mean", ("walker2d-medium-v5",)),)),
     "normalized": Protocol("normalized", ("halfcheetah-medium-replay-v5", "halfcheetah-expert-v5", "hopper-medium-v5",
-                                          "walker2d-medium-v5"), (0, 1, 2), 200_000, 10_000, 50_000, 10_000, 5, 500,
+                                          "walker2d-medium-v5", "walker2d-expert-v5"), (0, 1, 2), 200_000, 10_000,
+                           50_000, 10_000, 5, 500,
                            note="not the paper's: TD3BC on the frozen features normalised with their dataset mean and "
                            "std (the _norm variants) against the same encoders unnormalised (the paper12 cells, reused)"
-                           ", where MICo or SimSR+RS+EBS fell below TD3BC in paper12 and on two where they did not; "
-                           "paper12's steps and evaluation",
+                           ", where MICo or SimSR+RS+EBS fell below TD3BC in paper12 (walker2d-expert, added later, "
+                           "the farthest: SimSR+RS+EBS's features have a per-dimension std of 0.05 there) and on two "
+                           "where they did not; paper12's steps and evaluation",
                            checkpoint_every=10_000, final_eval_episodes=10,
                            variants=("mico_norm", "mico_ebs_norm", "simsr_rs_ebs_norm", "mico", "mico_ebs",
                                      "simsr_rs_ebs", "td3bc")),
