@@ -86,11 +86,13 @@ def train_group(cells: Sequence[sweep.Cell], device: str = "cpu") -> dict[sweep.
     pretrained = [_pretrain(cell) for cell in cells]
     encoders = [path for path, _, _ in pretrained]
     evaluations = _Evaluations(env_id, cells)
+    # each agent's SB3 logs (progress.csv: its train/* values) in the first cell's run folder, removed with it
+    log_dir = sweep.run_folder(cells[0]) / "stacked_logs"
     start = time.perf_counter()
     models = train_seeds(dataset, [c.seed for c in cells], config.steps, env=env_id,
                          encoders=None if encoders[0] is None else encoders, device=device, log_interval=config.log_interval,
-                         callback=evaluations if config.eval_freq > 0 else None, callback_freq=max(config.eval_freq, 0),
-                         **config.td3bc)
+                         log_dir=log_dir, callback=evaluations if config.eval_freq > 0 else None,
+                         callback_freq=max(config.eval_freq, 0), **config.td3bc)
     evaluations.final(models)
     wall = time.perf_counter() - start
     records = {}
@@ -99,6 +101,7 @@ def train_group(cells: Sequence[sweep.Cell], device: str = "cpu") -> dict[sweep.
         records[cell] = {"eval": {"steps": list(callback.timesteps), "normalized_scores": list(callback.normalized_scores),
                                   "mean_returns": list(callback.mean_rewards)},
                          "pretrain_settings": config.pretrain, **curves, "td3bc_wall_time_s": share,
+                         "train_curves": sweep.train_curves(log_dir / f"seed{cell.seed}" / "progress.csv"),
                          "cell_wall_time_s": pretrain_s + share, "backend": "stacked",
                          "stacked": {"seeds": [c.seed for c in cells], "wall_time_s": wall, "device": str(device),
                                      "sampling": "device_sampling (torch generator per seed)"}}

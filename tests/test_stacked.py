@@ -196,6 +196,8 @@ def test_sweep_stacked_backend_writes_the_sweeps_cell_files(tmp_path: Path, monk
             assert sweep.is_finished(file) and record["seed"] == seed and record["variant"] == variant
             assert record["backend"] == "stacked" and record["stacked"]["seeds"] == [0, 1]
             assert record["eval"]["steps"] == expected["eval"]["steps"]  # the run_train schedule, final one last
+            # each agent's own training values, from its own log
+            assert record["train_curves"]["steps"][-1] == 50 and record["train_curves"]["bc_loss"]
             if variant == "simsr_rs_ebs":
                 assert set(record) - {"backend", "stacked"} == set(expected)
                 assert record["effective_dim"]["steps"] == expected["effective_dim"]["steps"]
