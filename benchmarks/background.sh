@@ -51,8 +51,9 @@ QUEUE_1=("controls $OWN_CONTROLS" "horizon - - 0" "normalized simsr_rs_ebs_norm 
          "paper12 $MAIN_PAIR" "horizon" "paper12" "ablations"
          "representations $OWN_REPR"
          "representations $REPR_OWN_BASELINES" "normalized $OWN_NORM")
-QUEUE_2=("representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12" "ablations"
-         "normalized $OWN_NORM" "controls $OWN_CONTROLS" "horizon")
+# worker 2 starts with simsr_rs_ebs_norm: standardised features closed SimSR+RS+EBS's gap on walker2d-expert (seed 0)
+QUEUE_2=("normalized simsr_rs_ebs_norm" "representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12"
+         "ablations" "normalized mico_norm,mico_ebs_norm" "controls $OWN_CONTROLS" "horizon")
 
 setup() {
   mkdir -p "$LOGS"

@@ -104,18 +104,19 @@ def test_background_estimate_reads_each_dry_run_and_adds_them_up(tmp_path: Path)
                             text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
-    # the seven queue lines of worker 2, then the sum
-    assert len(lines) == 8 and lines[-1] == "in all: 10.5 core-hours (cells running now count as left)"
-    assert lines[5] == "controls random_encoder: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
-    assert lines[6] == "horizon (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
-    assert lines[2] == "paper12 (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    # the eight queue lines of worker 2, then the sum
+    assert len(lines) == 9 and lines[-1] == "in all: 12 core-hours (cells running now count as left)"
+    assert lines[0] == "normalized simsr_rs_ebs_norm: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    assert lines[6] == "controls random_encoder: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    assert lines[7] == "horizon (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    assert lines[3] == "paper12 (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
     # status-file: the same estimate in a markdown file written whole (no temp file left beside it)
     status = tmp_path / "status.md"
     result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "status-file", str(status)],
                             capture_output=True, text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
     text = status.read_text()
-    assert text.startswith("# The background sweeps\n") and "- in all: 10.5 core-hours" in text
+    assert text.startswith("# The background sweeps\n") and "- in all: 12 core-hours" in text
     assert "- paper12 (all variants): 5 cells to run: 1.5 core-hours" in text and "Cells finished in the last 12" in text
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("status.md")] == ["status.md"]
 
