@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import math
 import os
@@ -258,26 +259,21 @@ def horizon_markdown(records: list[dict[str, Any]], every: int = HORIZON_STEP) -
     header = "| dataset | variant | " + " | ".join(f"{at // 1000}k" for at in steps) + " |"
     lines = [f"## Score against TD3+BC steps (every {every // 1000}k)", "",
              f"Mean ± SE (seeds) of the normalised score at each multiple of {every:,} TD3+BC steps, in the same runs "
-             "(the last column is the final evaluation, over more episodes than the others). A difference row is "
+             "(at a protocol's last step, the final evaluation, over more episodes than the others). A difference row is "
              "paired over the seeds where both variants have that evaluation, against TD3BC.", "",
              header, "|---|---|" + "---|" * len(steps)]
+
     for dataset in sorted({r["dataset"] for r in records}):
         here = [r for r in records if r["dataset"] == dataset]
         present = [v for v in variants if any(r["variant"] == v for r in here)]
-        for variant in present:
-            row = []
-            for at in steps:
-                values = [v for r in here if r["variant"] == variant
-                          for v in [score_at_step(r, at)] if v is not None]
-                row.append(_fmt(*mean_and_standard_error(values), len(values)) if values else "-")
-            lines.append(f"| {dataset} | {variant} | " + " | ".join(row) + " |")
         base = "td3bc" if "td3bc" in present else present[0]
-        for a in (v for v in present if v != base):
-            row = []
-            for at in steps:
-                diffs = paired_differences(here, a, base, value=lambda r, at=at: score_at_step(r, at))
-                row.append(_fmt(*mean_and_standard_error(diffs), len(diffs)) if diffs else "-")
-            lines.append(f"| {dataset} | {a} - {base} | " + " | ".join(row) + " |")
+        rows = [(variant, [[score for r in here if r["variant"] == variant
+                            for score in [score_at_step(r, at)] if score is not None] for at in steps])
+                for variant in present]
+        rows += [(f"{a} - {base}", [paired_differences(here, a, base, value=functools.partial(score_at_step, step=at))
+                                    for at in steps]) for a in present if a != base]
+        lines += [f"| {dataset} | {label} | " + " | ".join(_fmt(*mean_and_standard_error(v), len(v)) if v else "-"
+                                                         for v in values) + " |" for label, values in rows]
     return [*lines, ""]
 
 
