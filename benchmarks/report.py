@@ -162,6 +162,32 @@ def load_dataset_cards(results_root: str | os.PathLike, protocol: str) -> dict[s
     return cards
 
 
+def add_source_versions(cards: dict[str, dict[str, Any]], records: list[dict[str, Any]],
+                        results_root: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """``cards`` with the versions that reused cells ran on: a cell copied from another protocol (``reused_from``,
+    ``<protocol>/<dataset>/...``) trained on that protocol's data, which this protocol's card may never have met (it
+    was made on another machine). Each digest such a cell recorded that ``cards`` lacks and the source protocol's card
+    describes is added to ``earlier``, marked ``"card": <source protocol>``. Returns new cards; ``cards`` is left as it
+    is, and so is a dataset with no card here."""
+    out = {dataset: {**card, "earlier": list(card.get("earlier", []))} for dataset, card in cards.items()}
+    sources: dict[str, dict[str, dict[str, Any]]] = {}
+    for record in records:
+        source, digest = record.get("reused_from"), (record.get("settings") or {}).get("dataset_sha256")
+        card = out.get(record["dataset"])
+        if not isinstance(source, str) or not isinstance(digest, str) or card is None:
+            continue
+        if digest in {version["sha256"] for version in [card, *card["earlier"]]}:
+            continue
+        protocol = pathlib.PurePosixPath(source).parts[0]
+        if protocol not in sources:
+            sources[protocol] = load_dataset_cards(results_root, protocol)
+        other = sources[protocol].get(record["dataset"])
+        found = next((v for v in ([other, *other["earlier"]] if other else []) if v["sha256"] == digest), None)
+        if found is not None:
+            card["earlier"].append({**{k: v for k, v in found.items() if k != "earlier"}, "card": protocol})
+    return out
+
+
 def datasets_markdown(records: list[dict[str, Any]], cards: dict[str, dict[str, Any]]) -> list[str]:
     """The data the cells trained on: each version of each dataset's file (its card and the card's ``earlier``
     entries) with the number of cells that recorded its digest."""
@@ -171,7 +197,8 @@ def datasets_markdown(records: list[dict[str, Any]], cards: dict[str, dict[str, 
              "arrays. Each cell records the digest of the file it ran on (`settings.dataset_sha256`; cells before "
              "2026-12-17 07:40 UTC do not). The same generator, policy file and seed give other bytes on another CPU "
              "or MuJoCo release (rounding, which the rollouts amplify), so a dataset the sweep met on more than one "
-             "machine has more than one version: the card keeps the ones it replaced (`earlier`). The statistics pool "
+             "machine has more than one version: the card keeps the ones it replaced (`earlier`); a version marked "
+             "with another protocol's card is the one that protocol's cells, reused here, ran on. The statistics pool "
              "a dataset's cells over its versions, as draws of one data distribution; the versions' own scores show "
              "how far apart they are.", "",
              "| dataset | version | transitions | episodes | data's normalised score | sha256 | made with | cells |",
@@ -192,7 +219,8 @@ def datasets_markdown(records: list[dict[str, Any]], cards: dict[str, dict[str, 
             parts = [str(version["cpu"])] if version.get("cpu") else []
             parts += [f"mujoco {made['mujoco']}"] if made.get("mujoco") else []
             made_with = ", ".join(parts) or "-"
-            lines.append(f"| {dataset} | {'now' if k == 0 else 'earlier'} | {version['transitions']:,} | "
+            name = "now" if k == 0 else f"{version['card']}'s card" if version.get("card") else "earlier"
+            lines.append(f"| {dataset} | {name} | {version['transitions']:,} | "
                          f"{version['episodes']:,} | {'-' if not isinstance(score, (int, float)) else f'{score:.1f}'} | "
                          f"`{version['sha256'][:12]}` | {made_with} | {digests.count(version['sha256'])} |")
         if None in digests:
@@ -976,7 +1004,8 @@ def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_d
         drawn.append(plot_profiles(statistics["taus"], statistics["profiles"], statistics["bands"], out))
         if statistics["improvement"]:
             drawn.append(plot_improvement(statistics["improvement"], out))
-    text = markdown(records, protocol, statistics, load_dataset_cards(results_root, protocol))
+    cards = add_source_versions(load_dataset_cards(results_root, protocol), records, results_root)
+    text = markdown(records, protocol, statistics, cards)
     report = write_file_atomically(out / "report.md", lambda tmp: tmp.write_text(text))
     return {"report": report, "plots": drawn, "records": len(records)}
 

@@ -182,6 +182,36 @@ def test_the_sweep_cards_its_dataset_and_the_report_checks_each_cells_digest(tin
                                             report.load_dataset_cards(results, "tiny"))
 
 
+def test_the_report_finds_a_reused_cells_bytes_on_its_source_protocols_card(tmp_path: pathlib.Path) -> None:
+    # protocol a met the dataset on two machines (digests x now, y earlier); protocol b met it once (z) and reused
+    # two of a's cells, one on y and one on bytes a's card does not describe either (w)
+    def card(digest: str, episodes: int, earlier: list | None = None) -> dict:
+        return {"dataset": "hopper-random-v5", "sha256": digest, "transitions": 2000, "episodes": episodes,
+                "normalized_score": float(episodes), "earlier": earlier or []}
+
+    x, y, z, w = ("x" * 64, "y" * 64, "z" * 64, "w" * 64)
+    for protocol, content in (("a", card(x, 10, [card(y, 11)])), ("b", card(z, 12))):
+        folder = tmp_path / protocol / "hopper-random-v5"
+        folder.mkdir(parents=True)
+        (folder / "dataset.json").write_text(json.dumps(content))
+    records = [{"dataset": "hopper-random-v5", "variant": "td3bc", "seed": seed, "settings": {"dataset_sha256": d},
+                **({"reused_from": f"a/hopper-random-v5/td3bc/seed{seed}.json"} if d != z else {})}
+               for seed, d in enumerate((z, y, w))]
+    cards = report.load_dataset_cards(tmp_path, "b")
+    found = report.add_source_versions(cards, records, tmp_path)
+    assert cards["hopper-random-v5"]["earlier"] == []  # the caller's cards are left as they are
+    assert [(v["sha256"], v.get("card")) for v in found["hopper-random-v5"]["earlier"]] == [(y, "a")]
+    lines = report.datasets_markdown(records, found)
+    rows = [line for line in lines if line.startswith("| hopper-random-v5")]
+    assert [row.split(" | ")[1] for row in rows] == ["now", "a's card"]
+    assert rows[0].endswith(" | 1 |") and rows[1].endswith(" | 1 |") and " 11.0 " in rows[1]
+    flagged = [line for line in lines if line.startswith("**")]
+    assert len(flagged) == 1 and "1 cell(s)" in flagged[0] and "seed2" in flagged[0] and "seed1" not in flagged[0]
+    # a reused cell whose bytes this protocol's own card has gets no second row
+    records[1]["settings"]["dataset_sha256"] = z
+    assert report.add_source_versions(cards, records, tmp_path)["hopper-random-v5"]["earlier"] == []
+
+
 def test_rerun_skips_finished_cells_and_reruns_a_missing_one(tiny_sweep: tuple[pathlib.Path, dict],
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     root, _ = tiny_sweep
