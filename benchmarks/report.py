@@ -515,6 +515,8 @@ CLAIMS: tuple[tuple[str, str, str, str, str], ...] = (
      "ours (feature scale)"),
     ("MICo+EBS on normalised features at or above TD3BC", "mico_ebs_norm", "td3bc", "not_below",
      "ours (feature scale)"),
+    ("SimSR+RS+EBS on normalised features at or above TD3BC", "simsr_rs_ebs_norm", "td3bc", "not_below",
+     "ours (feature scale)"),
     # not the paper's: the control of the frozen-encoder pipeline (protocol controls)
     ("SimSR+RS+EBS pretraining improves on its initial (random) encoder", "simsr_rs_ebs", "random_encoder", "greater",
      "ours (control)"),
