@@ -136,6 +136,9 @@ commit_once() {
 write_status() {  # FILE: the cells in, the core-hours left and the last 12 hours' cells, as markdown (written whole)
   local file="$1" tmp protocol
   tmp="$(mktemp "$file.XXXXXX")"
+  # a stop (the process group's TERM) or a Ctrl-C while writing leaves no temp file beside the status file
+  trap "rm -f -- $(printf %q "$tmp"); exit 143" TERM
+  trap "rm -f -- $(printf %q "$tmp"); exit 130" INT
   {
     echo "# The background sweeps"
     echo
@@ -155,6 +158,7 @@ write_status() {  # FILE: the cells in, the core-hours left and the last 12 hour
     done
   } >"$tmp"
   mv "$tmp" "$file"
+  trap - TERM INT
 }
 
 commit_loop() {

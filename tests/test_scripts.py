@@ -11,7 +11,9 @@ import ast
 import importlib
 import importlib.util
 import os
+import signal
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -119,6 +121,31 @@ def test_background_estimate_reads_each_dry_run_and_adds_them_up(tmp_path: Path)
     assert text.startswith("# The background sweeps\n") and "- in all: 12 core-hours" in text
     assert "- paper12 (all variants): 5 cells to run: 1.5 core-hours" in text and "Cells finished in the last 12" in text
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("status.md")] == ["status.md"]
+
+
+def test_background_status_file_stopped_mid_write_leaves_the_old_file_and_no_temp_file(tmp_path: Path) -> None:
+    # a stand-in python that blocks, so the TERM that `stop` sends the process group lands while the file is written
+    fake = tmp_path / "sweepvenv" / "bin" / "python"
+    fake.parent.mkdir(parents=True)
+    fake.write_text("#!/bin/sh\nexec sleep 60\n")
+    fake.chmod(0o755)
+    status = tmp_path / "status.md"
+    status.write_text("old\n")
+    proc = subprocess.Popen(["bash", str(ROOT / "benchmarks" / "background.sh"), "status-file", str(status)],
+                            env={**os.environ, "SWEEP_WORK": str(tmp_path)}, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 20
+        while not [p for p in tmp_path.iterdir() if p.name.startswith("status.md.")] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [p for p in tmp_path.iterdir() if p.name.startswith("status.md.")], "no temp file was written"
+        time.sleep(0.2)  # inside the estimate's blocking python
+        os.killpg(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=20) == 143
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("status.md")) == ["status.md"]
+    assert status.read_text() == "old\n"
 
 
 def test_background_worker_runs_its_queue_lines_with_their_variants_datasets_and_seeds(tmp_path: Path) -> None:
