@@ -127,18 +127,18 @@ def test_background_status_file_stopped_mid_write_leaves_the_old_file_and_no_tem
     # a stand-in python that blocks, so the TERM that `stop` sends the process group lands while the file is written
     fake = tmp_path / "sweepvenv" / "bin" / "python"
     fake.parent.mkdir(parents=True)
-    fake.write_text("#!/bin/sh\nexec sleep 60\n")
+    started = tmp_path / "started"
+    fake.write_text(f"#!/bin/sh\ntouch {started}\nexec sleep 60\n")
     fake.chmod(0o755)
     status = tmp_path / "status.md"
     status.write_text("old\n")
     proc = subprocess.Popen(["bash", str(ROOT / "benchmarks" / "background.sh"), "status-file", str(status)],
                             env={**os.environ, "SWEEP_WORK": str(tmp_path)}, start_new_session=True)
     try:
-        deadline = time.monotonic() + 20
-        while not [p for p in tmp_path.iterdir() if p.name.startswith("status.md.")] and time.monotonic() < deadline:
+        deadline = time.monotonic() + 30
+        while not started.exists() and time.monotonic() < deadline:  # the temp file is open, inside the estimate
             time.sleep(0.05)
-        assert [p for p in tmp_path.iterdir() if p.name.startswith("status.md.")], "no temp file was written"
-        time.sleep(0.2)  # inside the estimate's blocking python
+        assert started.exists() and [p for p in tmp_path.iterdir() if p.name.startswith("status.md.")]
         os.killpg(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=20) == 143
     finally:
