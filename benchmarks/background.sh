@@ -46,9 +46,11 @@ MAIN_PAIR="simsr_rs_ebs,td3bc"
 # then horizon's seed 0 (4 cells, 4x paper12's TD3+BC steps): whether the expert datasets' gap to TD3BC closes with
 # training; then paper12's main pair, horizon's other seeds and the rest. (The estimate reads QUEUE_2, whose lines
 # do not overlap.)
-# normalized's walker2d-expert cells (added later) follow horizon's seed 0: standardised features there
+# normalized's walker2d-expert cells (added later) follow horizon's seed 0: standardised features there; the
+# ablations' seed 0 (tau, c_r and the paper's reward pipeline: 20 cells, none in before) comes before the rest of
+# paper12, so that every claim has cells while worker 2 goes on with paper12
 QUEUE_1=("controls $OWN_CONTROLS" "horizon - - 0" "normalized simsr_rs_ebs_norm walker2d-expert-v5"
-         "paper12 $MAIN_PAIR" "horizon" "paper12" "ablations"
+         "paper12 $MAIN_PAIR" "horizon" "ablations - - 0" "paper12" "ablations"
          "representations $OWN_REPR"
          "representations $REPR_OWN_BASELINES" "normalized $OWN_NORM")
 # worker 2 starts with simsr_rs_ebs_norm: standardised features closed SimSR+RS+EBS's gap on walker2d-expert (seed 0)
