@@ -166,5 +166,6 @@ def test_background_worker_runs_its_queue_lines_with_their_variants_datasets_and
     assert runs[1] == "benchmarks/sweep.py --protocol horizon --seeds 0"
     assert runs[2] == "benchmarks/sweep.py --protocol normalized --variants simsr_rs_ebs_norm --datasets walker2d-expert-v5"
     assert runs[3] == "benchmarks/sweep.py --protocol paper12 --variants simsr_rs_ebs,td3bc"
-    assert runs[4:6] == ["benchmarks/sweep.py --protocol horizon", "benchmarks/sweep.py --protocol paper12"]
+    assert runs[4:7] == ["benchmarks/sweep.py --protocol horizon", "benchmarks/sweep.py --protocol ablations --seeds 0",
+                         "benchmarks/sweep.py --protocol paper12"]
     assert "=== " in result.stdout and "horizon" in result.stdout and "seeds 0" in result.stdout
