@@ -43,7 +43,12 @@ from typing import Any
 import numpy as np
 
 from sb3_bisim.utils import write_file_atomically
-from sb3_bisim.variants import ABLATION_REWARD_SCALES, ABLATION_TAUS, ALL_VARIANTS  # the one table of variants
+from sb3_bisim.variants import (  # the one table of variants
+    ABLATION_REWARD_SCALES,
+    ABLATION_TAUS,
+    ALL_VARIANTS,
+    same_settings,
+)
 
 HERE = pathlib.Path(__file__).resolve().parent
 #: the sweep's results root (``sweep.RESULTS``)
@@ -743,21 +748,9 @@ def paper_figures_markdown() -> list[str]:
 
 
 # ----------------------------------------------------------------------------- ablations
-def _settings(variant: str) -> str:
-    """A variant's settings as one comparable string; RS's ``reward_scale`` None is its value, c_r = 1 - gamma."""
-    settings = ALL_VARIANTS[variant].as_dict()
-    pretrain = settings["pretrain"]
-    if pretrain and pretrain.get("reward_scaling") and pretrain.get("reward_scale") is None:
-        pretrain["reward_scale"] = round(1.0 - pretrain.get("gamma", 0.99), 12)
-    return json.dumps(settings, sort_keys=True)
-
-
 def _same_settings(variant: str) -> list[str]:
     """``variant`` and the variants of the table with the very same settings (simsr_rs_cr0.01 is simsr_rs_tau0.5)."""
-    if variant not in ALL_VARIANTS:
-        return [variant]
-    settings = _settings(variant)
-    return [variant, *(v for v in ALL_VARIANTS if v != variant and _settings(v) == settings)]
+    return same_settings(variant, ALL_VARIANTS)
 
 
 def ablation_table(records: list[dict[str, Any]], variants: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -783,9 +776,13 @@ def tau_verdict(records: list[dict[str, Any]]) -> tuple[str, str]:
     means = {}
     for tau in ABLATION_TAUS:
         variant = f"simsr_rs_tau{tau:g}"
-        scores = [r["final_normalized_score"] for r in records if r["variant"] in _same_settings(variant)]
+        # one score a (dataset, seed): a variant of the same settings (or its copy under this name) is the same run
+        aliases = _same_settings(variant)
+        scores: dict[tuple[str, int], float] = {}
+        for r in sorted((r for r in records if r["variant"] in aliases), key=lambda r: aliases.index(r["variant"])):
+            scores.setdefault((r["dataset"], r["seed"]), r["final_normalized_score"])
         if scores:
-            means[tau] = float(np.mean(scores))
+            means[tau] = float(np.mean(list(scores.values())))
     if len(means) < 2 or 0.6 not in means:
         return "-", "too few runs"
     best = max(means, key=means.get)

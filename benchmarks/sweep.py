@@ -75,7 +75,7 @@ from sb3_bisim.data.registry import DATASETS, PIXEL_DATASETS, available, retire_
 from sb3_bisim.errors import OutputExistsError
 from sb3_bisim.experiment import TrainConfig, run_train
 from sb3_bisim.utils import write_json_atomically
-from sb3_bisim.variants import ABLATIONS, ALL_VARIANTS, PIXEL_VARIANTS, Variant
+from sb3_bisim.variants import ABLATIONS, ALL_VARIANTS, PIXEL_VARIANTS, Variant, canonical_settings, same_settings
 from sb3_bisim.variants import VARIANTS as MAIN_VARIANTS
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -295,23 +295,28 @@ CELL_FIELDS = ("pretrain_steps", "td3bc_steps", "eval_freq", "eval_episodes", "d
 
 
 def cell_signature(protocol: dict[str, Any], dataset: str, variant: dict[str, Any], seed: int) -> dict[str, Any]:
-    """What a cell's result depends on, as JSON: the dataset and its size, the variant's definition, the seed and the
-    protocol's :data:`CELL_FIELDS` (``protocol`` as ``dataclasses.asdict`` gives it, or as a cell file records it)."""
+    """What a cell's result depends on, as JSON: the dataset and its size, the variant's definition
+    (:func:`~sb3_bisim.variants.canonical_settings`: a None c_r as the value it gives), the seed and the protocol's
+    :data:`CELL_FIELDS` (``protocol`` as ``dataclasses.asdict`` gives it, or as a cell file records it)."""
     # a field a cell file predates has its default (e.g. td3bc_kwargs, which older files do not record)
     defaults = {f.name: f.default for f in dataclasses.fields(Protocol)}
     size = dict((k, v) for k, v in protocol.get("dataset_sizes") or ()).get(dataset, protocol["dataset_size"])
-    return json.loads(json.dumps({"dataset": dataset, "dataset_size": size, "variant": variant, "seed": seed,
+    return json.loads(json.dumps({"dataset": dataset, "dataset_size": size, "variant": canonical_settings(variant),
+                                  "seed": seed,
                                   **{k: protocol.get(k, defaults[k]) for k in CELL_FIELDS}}))
 
 
 def find_same_cell(cell: Cell) -> pathlib.Path | None:
-    """A finished cell of another protocol under the same results root whose result this cell would reproduce
-    (equal :func:`cell_signature`: same dataset and size, variant definition, seed, steps and evaluation), or None."""
+    """A finished cell under the same results root whose result this cell would reproduce (equal
+    :func:`cell_signature`: same dataset and size, variant settings, seed, steps and evaluation), or None: the same
+    variant in another protocol, else a variant of the same settings under another name
+    (:func:`~sb3_bisim.variants.same_settings`: ablations' ``simsr_rs_tau0.6`` is ``simsr_rs_ebs``) in any protocol.
+    A copy (``reused_from``) is never a source."""
     want = cell_signature(dataclasses.asdict(cell.protocol), cell.dataset, VARIANTS[cell.variant].as_dict(), cell.seed)
-    for other in PROTOCOLS:
-        if other == cell.protocol.name:
-            continue
-        path = result_path(cell.out_root, other, cell.dataset, cell.variant, cell.seed)
+    candidates = [(other, variant) for variant in same_settings(cell.variant, VARIANTS) for other in PROTOCOLS
+                  if (other, variant) != (cell.protocol.name, cell.variant)]
+    for other, variant in candidates:
+        path = result_path(cell.out_root, other, cell.dataset, variant, cell.seed)
         try:
             record = json.loads(path.read_text())
             settings = record["settings"]
@@ -325,9 +330,10 @@ def find_same_cell(cell: Cell) -> pathlib.Path | None:
 
 def reuse_cell(cell: Cell, source: pathlib.Path) -> None:
     """Write ``cell``'s file as a copy of the equal cell ``source`` (:func:`find_same_cell`), saying so in
-    ``reused_from`` and recording this protocol in its settings; its wall time stays the source's."""
+    ``reused_from`` and recording this protocol (and this cell's variant name, where the source's variant has the
+    same settings under another) in it; its wall time stays the source's."""
     record = json.loads(source.read_text())
-    record.update(protocol=cell.protocol.name, reused_from=str(source.relative_to(cell.out_root)))
+    record.update(protocol=cell.protocol.name, variant=cell.variant, reused_from=str(source.relative_to(cell.out_root)))
     record["settings"] = {**record["settings"], "protocol": dataclasses.asdict(cell.protocol),
                           "protocol_description": cell.protocol.describe()}
     write_json_atomically(cell.path, record)
@@ -559,6 +565,13 @@ def run_cell(cell: Cell, d3rlpy_python: str | None = None, write: bool = True, r
     if holder is not None:
         return {"cell": name, "status": "skipped", "reason": f"claimed by {holder}"}
     try:
+        # a cell of the same settings that finished since the sweep was planned (e.g. simsr_rs_tau0.5 before
+        # simsr_rs_cr0.01 of the same sweep) is copied, not rerun
+        source = None if rerun else find_same_cell(cell)
+        if source is not None:
+            reuse_cell(cell, source)
+            return {"cell": name, "status": "skipped",
+                    "reason": f"the same cell as {source.relative_to(cell.out_root)}, copied"}
         return _run_cell(cell, name, d3rlpy_python, write)
     finally:
         claim_path(cell).unlink(missing_ok=True)
@@ -920,6 +933,21 @@ def _reuse_same_cells(cells: Sequence[Cell], dry_run: bool,
     return same
 
 
+def _twins(cells: Sequence[Cell]) -> dict[int, Cell]:
+    """The cells of one plan whose :func:`cell_signature` equals an earlier cell's of it (``simsr_rs_cr0.01`` after
+    ``simsr_rs_tau0.5``), by ``id``, each with that earlier cell: :func:`run_cell` copies them once it has run."""
+    first: dict[str, Cell] = {}
+    twins: dict[int, Cell] = {}
+    for cell in cells:
+        key = json.dumps(cell_signature(dataclasses.asdict(cell.protocol), cell.dataset,
+                                        VARIANTS[cell.variant].as_dict(), cell.seed), sort_keys=True)
+        if key in first:
+            twins[id(cell)] = first[key]
+        else:
+            first[key] = cell
+    return twins
+
+
 def _prepare_datasets(protocol: Protocol, datasets: Sequence[str], skip: str | None, say: Callable[..., None],
                       out_root: str | os.PathLike = RESULTS) -> tuple[dict[str, str], dict[str, str]]:
     """The dataset file of each dataset (generated when missing; not looked at when ``skip`` says why), and the
@@ -1009,10 +1037,15 @@ def sweep(protocol: Protocol, datasets: Sequence[str] | None = None, variants: S
     if reuse_only:
         say(f"reuse only: {len(todo)} cell(s) not run")
     elif dry_run:
+        twins = _twins(todo)
         for cell in todo:
-            say(f"  would run {cell.dataset}/{cell.variant}/seed{cell.seed} -> {cell.path}")
-        hours, basis = estimate_cost(todo, out_root)
-        say(f"estimated cost of the {len(todo)} cells to run: {hours:.1f} core-hours ({basis}); "
+            first = twins.get(id(cell))
+            say(f"  would run {cell.dataset}/{cell.variant}/seed{cell.seed} -> {cell.path}" if first is None else
+                f"  would copy {cell.dataset}/{cell.variant}/seed{cell.seed} from {first.variant} once that has run "
+                "(the same settings)")
+        to_run = [c for c in todo if id(c) not in twins]
+        hours, basis = estimate_cost(to_run, out_root)
+        say(f"estimated cost of the {len(to_run)} cells to run: {hours:.1f} core-hours ({basis}); "
             f"{hours / max(workers, 1):.1f} h on {workers} worker(s)")
     elif todo and backend == "ray":
         _run_ray(todo, workers, None if d3rlpy_python is None else str(python), ray_address, report)

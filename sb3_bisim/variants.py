@@ -11,6 +11,8 @@ without ``steps`` (a protocol's choice); ``td3bc`` holds keyword arguments of :c
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Any
 
@@ -114,6 +116,30 @@ CONTROLS: MappingProxyType = _table(
 #: every variant by name
 ALL_VARIANTS: MappingProxyType = MappingProxyType({**VARIANTS, **ABLATIONS, **REPRESENTATION_BASELINES,
                                                    **FEATURE_NORMALIZED, **CONTROLS})
+
+
+def canonical_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """A variant's settings (:meth:`Variant.as_dict`, or as a run record stores them) with a ``reward_scale`` of None
+    written as the c_r it gives, so that two variants that train alike compare equal: ``1 - gamma`` with reward
+    scaling (RS), 1 without (:func:`sb3_bisim.pretrain_encoder`). ``simsr_rs_cr0.01`` is then ``simsr_rs_tau0.5``
+    (and ``simsr_rs``), whose None gives 1 - 0.99; the pretraining is the same bit for bit, since c_r enters the loss
+    as a float32 factor (``tests/test_variants.py``). Settings without an explicit ``reward_scaling`` are left as
+    they are (its default depends on the objective)."""
+    out = json.loads(json.dumps(dict(settings)))
+    pretrain = out.get("pretrain")
+    if isinstance(pretrain, dict) and "reward_scaling" in pretrain and pretrain.get("reward_scale", None) is None:
+        gamma = pretrain.get("gamma", 0.99)
+        pretrain["reward_scale"] = round(1.0 - gamma, 12) if pretrain["reward_scaling"] else 1.0
+    return out
+
+
+def same_settings(name: str, table: Mapping[str, Variant] = ALL_VARIANTS) -> list[str]:
+    """``name`` and, after it, the variants of ``table`` that train alike (equal :func:`canonical_settings`), e.g.
+    ``same_settings("simsr_rs_tau0.6") == ["simsr_rs_tau0.6", "simsr_rs_ebs"]``; ``[name]`` for a name not in it."""
+    if name not in table:
+        return [name]
+    settings = canonical_settings(table[name].as_dict())
+    return [name, *(v for v, variant in table.items() if v != name and canonical_settings(variant.as_dict()) == settings)]
 
 
 def get_variant(name: str) -> Variant:

@@ -218,6 +218,18 @@ def test_reward_scale_defaults(hopper_data, reward_scaling, reward_scale, expect
     assert gamma_9.reward_scale == pytest.approx(0.1)
 
 
+def test_rs_default_reward_scale_trains_bit_for_bit_as_an_explicit_0_01(hopper_data):
+    # what lets the sweep copy simsr_rs_tau0.5's cells for simsr_rs_cr0.01 (sb3_bisim.variants.canonical_settings):
+    # c_r = 1 - 0.99 = 0.010000000000000009 and 0.01 are one float32 factor in the loss
+    def trained(reward_scale):
+        return weights(pretrain_encoder(hopper_data, objective="simsr", expectile=0.5, reward_scaling="minmax",
+                                        reward_scale=reward_scale, gamma=0.99, steps=40, seed=3, **SMALL))
+
+    default = trained(None)
+    assert_same_weights(default, trained(0.01))
+    assert not all(th.equal(default[k], v) for k, v in trained(0.0101).items())  # c_r does reach the weights
+
+
 def test_constant_rewards_with_minmax_give_a_clear_error(hopper_data):
     constant = with_rewards(hopper_data, np.ones(len(hopper_data), dtype=np.float32))
     with pytest.raises(ValueError, match=r"test-data.*rewards.*constant"):

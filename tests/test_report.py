@@ -244,6 +244,20 @@ def test_tau_ablation_best_near_0_6_and_worse_at_0_7(tmp_path: pathlib.Path) -> 
     assert report.tau_verdict(flat) == ("0.6", "not resolved")
 
 
+def test_tau_mean_counts_a_run_once_under_its_names(tmp_path: pathlib.Path) -> None:
+    # simsr_rs_ebs is simsr_rs_tau0.6: a (dataset, seed) that has a cell under both names (a copy) counts once
+    protocol = _protocol(["simsr_rs_tau0.5", "simsr_rs_tau0.6", "simsr_rs_ebs"], seeds=(0, 1, 2))
+    records = [write_cell(tmp_path, protocol, "a-medium-v5", "simsr_rs_tau0.5", seed, 30.0) for seed in (0, 1, 2)]
+    records += [write_cell(tmp_path, protocol, "a-medium-v5", "simsr_rs_ebs", seed, s)
+                for seed, s in ((0, 10.0), (1, 45.0), (2, 45.0))]
+    records.append(write_cell(tmp_path, protocol, "a-medium-v5", "simsr_rs_tau0.6", 0, 10.0))
+    # 0.6's mean is (10 + 45 + 45) / 3 = 33.3, above 0.5's 30; seed 0 counted twice it would be 27.5
+    assert report.tau_verdict(records) == ("0.6", "not resolved")
+    # the name's own cell stands for its seed, not the other name's: (-20 + 45 + 45) / 3 = 23.3
+    records[-1]["final_normalized_score"] = -20.0
+    assert report.tau_verdict(records) == ("0.5", "not resolved")
+
+
 def test_report_standard_error_over_unequal_seed_counts(tmp_path: pathlib.Path) -> None:
     # hand-made files: 3 seeds in one cell, 1 in another (no SE)
     protocol = _protocol(["td3bc", "simsr"])

@@ -256,6 +256,37 @@ def test_a_cell_another_protocol_ran_with_the_same_settings_is_copied_not_rerun(
             assert copy["eval"] == json.loads(source.read_text())["eval"]
 
 
+def test_a_cell_of_the_same_settings_under_another_name_is_copied_not_rerun(
+        tiny_sweep: tuple[pathlib.Path, dict], monkeypatch: pytest.MonkeyPatch) -> None:
+    root, _ = tiny_sweep
+    monkeypatch.setenv("SB3_BISIM_DATA", str(root / "datasets"))
+    results = root / "results"
+    # ablations' simsr_rs_tau0.6 is simsr_rs_ebs: tiny's cells are copied under the new name
+    taus = dataclasses.replace(TINY, name="tiny-taus", variants=("simsr_rs_tau0.6", "simsr_rs_tau0.5", "simsr_rs_cr0.01"))
+    monkeypatch.setitem(sweep.PROTOCOLS, taus.name, taus)
+    outcome = sweep.sweep(taus, variants=["simsr_rs_tau0.6"], seeds=[0], out_root=results, verbose=0, reuse_only=True)
+    copy = json.loads(sweep.result_path(results, "tiny-taus", "hopper-random-v5", "simsr_rs_tau0.6", 0).read_text())
+    source = sweep.result_path(results, "tiny", "hopper-random-v5", "simsr_rs_ebs", 0)
+    assert len(outcome["reused"]) == 1 and copy["reused_from"] == str(source.relative_to(results))
+    assert copy["variant"] == "simsr_rs_tau0.6" and copy["eval"] == json.loads(source.read_text())["eval"]
+    # in one sweep, simsr_rs_cr0.01 (RS's c_r 0.01 written out) waits for simsr_rs_tau0.5 and is copied from it; the
+    # dry run counts it as a copy, not a cost
+    lines: list[str] = []
+    monkeypatch.setattr("builtins.print", lambda *a, **k: lines.append(" ".join(map(str, a))))
+    sweep.sweep(taus, variants=["simsr_rs_tau0.5", "simsr_rs_cr0.01"], seeds=[0], out_root=results, dry_run=True)
+    assert any("would copy hopper-random-v5/simsr_rs_cr0.01/seed0 from simsr_rs_tau0.5" in line for line in lines)
+    assert any(line.startswith("estimated cost of the 1 cells to run") for line in lines)
+    monkeypatch.undo()
+    monkeypatch.setenv("SB3_BISIM_DATA", str(root / "datasets"))
+    monkeypatch.setitem(sweep.PROTOCOLS, taus.name, taus)
+    ran = sweep.sweep(taus, variants=["simsr_rs_tau0.5", "simsr_rs_cr0.01"], seeds=[0], out_root=results,
+                      verbose=0)["ran"]
+    assert [s["status"] for s in ran] == ["done", "skipped"] and "copied" in ran[1]["reason"]
+    twin = json.loads(sweep.result_path(results, "tiny-taus", "hopper-random-v5", "simsr_rs_cr0.01", 0).read_text())
+    assert twin["reused_from"] == "tiny-taus/hopper-random-v5/simsr_rs_tau0.5/seed0.json"
+    assert twin["final_normalized_score"] == ran[0]["final_normalized_score"]
+
+
 def test_nice_applies_to_a_one_worker_sweep_too(tiny_sweep: tuple[pathlib.Path, dict], tmp_path: pathlib.Path) -> None:
     root, _ = tiny_sweep  # its 2000-transition dataset is the tiny protocol's: no generation here
     env = {**os.environ, "SB3_BISIM_DATA": str(root / "datasets"), "OMP_NUM_THREADS": "1"}

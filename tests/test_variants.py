@@ -14,7 +14,9 @@ from sb3_bisim.variants import (
     FEATURE_NORMALIZED,
     REPRESENTATION_BASELINES,
     VARIANTS,
+    canonical_settings,
     get_variant,
+    same_settings,
 )
 
 CONFIGS = Path(__file__).resolve().parent.parent / "sb3_bisim" / "zoo_configs"
@@ -45,3 +47,19 @@ def test_the_table_holds_the_papers_settings() -> None:
         assert variant.pretrain == base.pretrain and variant.td3bc == {**base.td3bc, "normalize_features": True}
     with pytest.raises(ValueError, match="variant"):
         get_variant("dbc")
+
+
+def test_variants_that_train_alike_are_found_under_each_name() -> None:
+    # RS's default c_r is 1 - gamma = 0.01: simsr_rs, simsr_rs_tau0.5 and simsr_rs_cr0.01 are one run
+    assert same_settings("simsr_rs_cr0.01") == ["simsr_rs_cr0.01", "simsr_rs", "simsr_rs_tau0.5"]
+    assert same_settings("simsr_rs_tau0.6") == ["simsr_rs_tau0.6", "simsr_rs_ebs"]
+    # c_r = 1 with min-max rewards is not SimSR without RS (raw rewards, c_r = 1); the _paper pipeline is its own
+    assert same_settings("simsr_rs_cr1") == ["simsr_rs_cr1"] and same_settings("simsr") == ["simsr"]
+    assert same_settings("simsr_rs_ebs_paper") == ["simsr_rs_ebs_paper"] and same_settings("dbc") == ["dbc"]
+    settings = canonical_settings(ABLATIONS["simsr_rs_tau0.5"].as_dict())
+    assert settings["pretrain"]["reward_scale"] == 0.01 and ABLATIONS["simsr_rs_tau0.5"].pretrain["reward_scale"] is None
+    # without RS a None c_r is 1; an explicit value and settings without reward_scaling are kept
+    assert canonical_settings({"pretrain": {"reward_scaling": None, "reward_scale": None}})["pretrain"]["reward_scale"] == 1
+    assert canonical_settings({"pretrain": {"reward_scaling": "minmax", "reward_scale": None, "gamma": 0.9}})[
+        "pretrain"]["reward_scale"] == 0.1
+    assert canonical_settings({"pretrain": {"objective": "simsr"}}) == {"pretrain": {"objective": "simsr"}}
