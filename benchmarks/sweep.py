@@ -32,7 +32,9 @@ shortened), ``ablations``, ``representations`` (the baselines on four datasets),
 variants), ``controls`` (``random_encoder``: TD3BC on an untrained frozen encoder), ``horizon`` (SimSR+RS+EBS and
 TD3BC on the two expert datasets for 200k TD3+BC steps), ``full`` (the paper's) and
 ``tiny`` (tests); ``--dry-run`` lists a protocol's cells and their cost.
-A cell that another protocol ran with the same settings is copied (``reused_from``), not rerun; ``--reuse-only``
+A cell that another protocol ran with the same settings is copied (``reused_from``), not rerun, and so is a cell of
+the same settings under another variant name (``simsr_rs_tau0.6`` is ``simsr_rs_ebs``; ``simsr_rs_cr0.01``, RS's
+default c_r written out, is ``simsr_rs_tau0.5``), in any protocol or later in the same sweep; ``--reuse-only``
 copies those and runs nothing. Datasets whose behaviour policy is not bundled yet are reported and skipped.
 
     python benchmarks/sweep.py [--protocol NAME] [--tiny] [--datasets a,b] [--variants a,b] [--seeds 0,1]
