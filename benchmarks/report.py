@@ -748,16 +748,11 @@ def paper_figures_markdown() -> list[str]:
 
 
 # ----------------------------------------------------------------------------- ablations
-def _same_settings(variant: str) -> list[str]:
-    """``variant`` and the variants of the table with the very same settings (simsr_rs_cr0.01 is simsr_rs_tau0.5)."""
-    return same_settings(variant, ALL_VARIANTS)
-
-
 def ablation_table(records: list[dict[str, Any]], variants: list[str]) -> tuple[list[str], dict[str, str]]:
     """The rows of one ablation: per dataset, mean ± SE (seeds) of each of ``variants`` (or a same-settings one)."""
     table, source = score_table(records), {}
     for variant in variants:
-        source[variant] = next((v for v in _same_settings(variant) if any(key[1] == v for key in table)), variant)
+        source[variant] = next((v for v in same_settings(variant) if any(key[1] == v for key in table)), variant)
     lines = []
     for dataset in sorted({d for d, v in table if v in source.values()}):
         cells = [table.get((dataset, source[v])) for v in variants]
@@ -777,7 +772,7 @@ def tau_verdict(records: list[dict[str, Any]]) -> tuple[str, str]:
     for tau in ABLATION_TAUS:
         variant = f"simsr_rs_tau{tau:g}"
         # one score a (dataset, seed): a variant of the same settings (or its copy under this name) is the same run
-        aliases = _same_settings(variant)
+        aliases = same_settings(variant)
         scores: dict[tuple[str, int], float] = {}
         for r in sorted((r for r in records if r["variant"] in aliases), key=lambda r: aliases.index(r["variant"])):
             scores.setdefault((r["dataset"], r["seed"]), r["final_normalized_score"])

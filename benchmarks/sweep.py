@@ -308,13 +308,18 @@ def cell_signature(protocol: dict[str, Any], dataset: str, variant: dict[str, An
                                   **{k: protocol.get(k, defaults[k]) for k in CELL_FIELDS}}))
 
 
+def _signature(cell: Cell) -> dict[str, Any]:
+    """:func:`cell_signature` of a planned cell."""
+    return cell_signature(dataclasses.asdict(cell.protocol), cell.dataset, VARIANTS[cell.variant].as_dict(), cell.seed)
+
+
 def find_same_cell(cell: Cell) -> pathlib.Path | None:
     """A finished cell under the same results root whose result this cell would reproduce (equal
     :func:`cell_signature`: same dataset and size, variant settings, seed, steps and evaluation), or None: the same
     variant in another protocol, else a variant of the same settings under another name
     (:func:`~sb3_bisim.variants.same_settings`: ablations' ``simsr_rs_tau0.6`` is ``simsr_rs_ebs``) in any protocol.
     A copy (``reused_from``) is never a source."""
-    want = cell_signature(dataclasses.asdict(cell.protocol), cell.dataset, VARIANTS[cell.variant].as_dict(), cell.seed)
+    want = _signature(cell)
     candidates = [(other, variant) for variant in same_settings(cell.variant, VARIANTS) for other in PROTOCOLS
                   if (other, variant) != (cell.protocol.name, cell.variant)]
     for other, variant in candidates:
@@ -941,8 +946,7 @@ def _twins(cells: Sequence[Cell]) -> dict[int, Cell]:
     first: dict[str, Cell] = {}
     twins: dict[int, Cell] = {}
     for cell in cells:
-        key = json.dumps(cell_signature(dataclasses.asdict(cell.protocol), cell.dataset,
-                                        VARIANTS[cell.variant].as_dict(), cell.seed), sort_keys=True)
+        key = json.dumps(_signature(cell), sort_keys=True)
         if key in first:
             twins[id(cell)] = first[key]
         else:

@@ -123,7 +123,7 @@ def canonical_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
     written as the c_r it gives, so that two variants that train alike compare equal: ``1 - gamma`` with reward
     scaling (RS), 1 without (:func:`sb3_bisim.pretrain_encoder`). ``simsr_rs_cr0.01`` is then ``simsr_rs_tau0.5``
     (and ``simsr_rs``), whose None gives 1 - 0.99; the pretraining is the same bit for bit, since c_r enters the loss
-    as a float32 factor (``tests/test_variants.py``). Settings without an explicit ``reward_scaling`` are left as
+    as a float32 factor (``tests/test_pretrain.py``). Settings without an explicit ``reward_scaling`` are left as
     they are (its default depends on the objective)."""
     out = json.loads(json.dumps(dict(settings)))
     pretrain = out.get("pretrain")
