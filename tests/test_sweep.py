@@ -257,7 +257,8 @@ def test_a_cell_another_protocol_ran_with_the_same_settings_is_copied_not_rerun(
 
 
 def test_a_cell_of_the_same_settings_under_another_name_is_copied_not_rerun(
-        tiny_sweep: tuple[pathlib.Path, dict], monkeypatch: pytest.MonkeyPatch) -> None:
+        tiny_sweep: tuple[pathlib.Path, dict], monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
     root, _ = tiny_sweep
     monkeypatch.setenv("SB3_BISIM_DATA", str(root / "datasets"))
     results = root / "results"
@@ -271,14 +272,11 @@ def test_a_cell_of_the_same_settings_under_another_name_is_copied_not_rerun(
     assert copy["variant"] == "simsr_rs_tau0.6" and copy["eval"] == json.loads(source.read_text())["eval"]
     # in one sweep, simsr_rs_cr0.01 (RS's c_r 0.01 written out) waits for simsr_rs_tau0.5 and is copied from it; the
     # dry run counts it as a copy, not a cost
-    lines: list[str] = []
-    monkeypatch.setattr("builtins.print", lambda *a, **k: lines.append(" ".join(map(str, a))))
+    capsys.readouterr()
     sweep.sweep(taus, variants=["simsr_rs_tau0.5", "simsr_rs_cr0.01"], seeds=[0], out_root=results, dry_run=True)
+    lines = capsys.readouterr().out.splitlines()
     assert any("would copy hopper-random-v5/simsr_rs_cr0.01/seed0 from simsr_rs_tau0.5" in line for line in lines)
     assert any(line.startswith("estimated cost of the 1 cells to run") for line in lines)
-    monkeypatch.undo()
-    monkeypatch.setenv("SB3_BISIM_DATA", str(root / "datasets"))
-    monkeypatch.setitem(sweep.PROTOCOLS, taus.name, taus)
     ran = sweep.sweep(taus, variants=["simsr_rs_tau0.5", "simsr_rs_cr0.01"], seeds=[0], out_root=results,
                       verbose=0)["ran"]
     assert [s["status"] for s in ran] == ["done", "skipped"] and "copied" in ran[1]["reason"]
