@@ -17,7 +17,8 @@
 # workers go through the same queue in different orders; a cell claimed by one is skipped by the other
 # (benchmarks/sweep.py's claim files), so they split the work. Every 30 minutes the commit loop copies the cells one
 # protocol can take from another (--reuse-only), regenerates the reports without plots and commits the finished
-# cells by pathspec under the lock /tmp/git.lock (take the same lock for a commit of your own while it runs).
+# cells the reports counted, by pathspec, under the lock /tmp/git.lock (take the same lock for a commit of your own
+# while it runs).
 # Datasets are generated on first use into $SB3_BISIM_DATA (default ~/.sb3_bisim/datasets) with mujoco 4.0.1, the
 # version the committed cells record; a file made on another CPU still has other bytes (rounding), which the
 # dataset cards keep apart (sweep.record_dataset).
@@ -111,6 +112,42 @@ commit_once() {
     PYTHONPATH="$MAIN" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" --reuse-only --out "$OUT" \
       >/dev/null 2>&1 || true
   done
+  # The reports must count exactly the cells the commit holds: a cell a worker finishes while the reports are built
+  # would otherwise go into the commit uncounted (aaf2001 held 42 ablation cells, its report 41). So list the new and
+  # changed files in the sweep folder, build the reports and list them again; commit the listed files only when the
+  # two lists agree (a cell finishing after the second list waits for the next commit).
+  local before after message tries=0
+  while true; do
+    before="$(sweep_changes)"
+    build_reports
+    message="sweeps: $(counts) cells in; reports regenerated"
+    after="$(sweep_changes)"
+    [ "$before" = "$after" ] && break
+    tries=$((tries + 1))
+    if [ "$tries" -ge 3 ]; then echo "$(date -u +%FT%TZ) cells kept finishing during the reports; next time"; return 0; fi
+  done
+  local paths=(benchmarks/results/paper12 benchmarks/results/ablations benchmarks/results/representations
+               benchmarks/results/normalized benchmarks/results/controls benchmarks/results/horizon
+               benchmarks/results/sweep_status.md)
+  local existing=() p cells=()
+  for p in "${paths[@]}"; do [ -e "$p" ] && existing+=("$p"); done
+  [ -n "$before" ] && mapfile -t cells <<<"$before"
+  existing+=("${cells[@]}")
+  (
+    flock 9
+    git add -- "${existing[@]}"
+    if ! git diff --cached --quiet -- "${existing[@]}"; then
+      git commit --quiet -m "$message" -- "${existing[@]}"
+      echo "$(date -u +%FT%TZ) committed $(git rev-parse --short HEAD)"
+    fi
+  ) 9>/tmp/git.lock
+}
+
+sweep_changes() {  # the sweep folder's new and changed files that git keeps (not checkpoints or claims), one a line
+  git -C "$MAIN" ls-files --others --modified --exclude-standard -- benchmarks/results/sweep | sort
+}
+
+build_reports() {  # every protocol's report (no plots) and the status file, from the cells on disk
   local protocol
   for protocol in $PROTOCOLS; do
     if [ -d "$OUT/$protocol" ]; then
@@ -119,20 +156,6 @@ commit_once() {
     fi
   done
   write_status benchmarks/results/sweep_status.md || echo "status file failed"
-  local paths=(benchmarks/results/sweep benchmarks/results/paper12 benchmarks/results/ablations
-               benchmarks/results/representations benchmarks/results/normalized benchmarks/results/controls
-               benchmarks/results/horizon
-               benchmarks/results/sweep_status.md)
-  local existing=() p
-  for p in "${paths[@]}"; do [ -e "$p" ] && existing+=("$p"); done
-  (
-    flock 9
-    git add -- "${existing[@]}"
-    if ! git diff --cached --quiet -- "${existing[@]}"; then
-      git commit --quiet -m "sweeps: $(counts) cells in; reports regenerated" -- "${existing[@]}"
-      echo "$(date -u +%FT%TZ) committed $(git rev-parse --short HEAD)"
-    fi
-  ) 9>/tmp/git.lock
 }
 
 write_status() {  # FILE: the cells in, the core-hours left and the last 12 hours' cells, as markdown (written whole)

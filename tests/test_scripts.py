@@ -169,3 +169,44 @@ def test_background_worker_runs_its_queue_lines_with_their_variants_datasets_and
     assert runs[4:7] == ["benchmarks/sweep.py --protocol horizon", "benchmarks/sweep.py --protocol ablations --seeds 0",
                          "benchmarks/sweep.py --protocol paper12"]
     assert "=== " in result.stdout and "horizon" in result.stdout and "seeds 0" in result.stdout
+
+
+def test_background_commit_holds_exactly_the_cells_its_report_counts(tmp_path: Path) -> None:
+    # a repository with background.sh and one finished cell; the stand-in python's report lists the cells it finds,
+    # and a second cell finishes just after the first report read the folder (a worker, mid-commit)
+    repo = tmp_path / "main"
+    (repo / "benchmarks").mkdir(parents=True)
+    (repo / "benchmarks" / "background.sh").write_text((ROOT / "benchmarks" / "background.sh").read_text())
+    cells = repo / "benchmarks" / "results" / "sweep" / "paper12" / "hopper-medium-v5" / "td3bc"
+    cells.mkdir(parents=True)
+    (cells / "seed0.json").write_text("{}\n")
+    late = tmp_path / "late"
+    fake = tmp_path / "sweepvenv" / "bin" / "python"
+    fake.parent.mkdir(parents=True)
+    fake.write_text(
+        "#!/bin/sh\n"
+        'case "$*" in *report.py*--no-plots*)\n'
+        '  p=$(echo "$*" | sed "s/.*--protocol \\([a-z0-9]*\\).*/\\1/"); mkdir -p benchmarks/results/$p\n'
+        '  (cd benchmarks/results/sweep/$p && find . -name "seed*.json" | sort) > benchmarks/results/$p/report.md\n'
+        f'  if [ ! -e {late} ]; then touch {late}; echo "{{}}" > {cells}/seed1.json; fi ;;\n'
+        "esac\n")
+    fake.chmod(0o755)
+    git_env = {**os.environ, "SWEEP_WORK": str(tmp_path), "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t",
+               "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
+    subprocess.run(["git", "init", "--quiet", str(repo)], check=True)
+    subprocess.run(["git", "-C", str(repo), "add", "benchmarks/background.sh"], check=True)
+    subprocess.run(["git", "-C", str(repo), "commit", "--quiet", "-m", "init"], check=True, env=git_env)
+    result = subprocess.run(["bash", str(repo / "benchmarks" / "background.sh"), "commit"], capture_output=True,
+                            text=True, env=git_env)
+    assert result.returncode == 0, result.stderr
+    assert late.exists() and "committed" in result.stdout
+
+    def committed(path: str) -> str:
+        return subprocess.run(["git", "-C", str(repo), "show", f"HEAD:{path}"], capture_output=True, text=True,
+                              check=True).stdout
+
+    tree = subprocess.run(["git", "-C", str(repo), "ls-tree", "-r", "--name-only", "HEAD"], capture_output=True,
+                          text=True, check=True).stdout.split()
+    held = sorted("./" + p.split("sweep/paper12/")[1] for p in tree if "sweep/paper12/" in p)
+    assert held == ["./hopper-medium-v5/td3bc/seed0.json", "./hopper-medium-v5/td3bc/seed1.json"]
+    assert committed("benchmarks/results/paper12/report.md").split() == held
