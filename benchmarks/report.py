@@ -824,6 +824,13 @@ def _pyplot() -> Any:
     return plt
 
 
+def variant_colors(variants: list[str]) -> dict[str, Any]:
+    """One colour per variant, the same in every plot of a report: matplotlib's tab10 for up to 10 variants and tab20
+    beyond (the default cycle repeats after 10, so the ablations' 11 variants drew two lines in one colour)."""
+    cmap = _pyplot().get_cmap("tab10" if len(variants) <= 10 else "tab20")
+    return {variant: cmap(i % cmap.N) for i, variant in enumerate(variants)}
+
+
 def _save(fig: Any, path: pathlib.Path) -> pathlib.Path:
     """Save a figure atomically as PNG and close it."""
     fig.tight_layout()
@@ -850,6 +857,7 @@ def plot_learning_curves(records: list[dict[str, Any]], out_dir: pathlib.Path) -
     plt = _pyplot()
     paths = []
     cells = _by_cell(records)
+    colors = variant_colors(_variants(records))
     for dataset in sorted({d for d, _ in cells}):
         fig, ax = plt.subplots(figsize=(6.4, 4.2))
         for (d, variant), group in sorted(cells.items(), key=lambda item: _variant_rank(item[0][1])):
@@ -857,8 +865,8 @@ def plot_learning_curves(records: list[dict[str, Any]], out_dir: pathlib.Path) -
             if curve is None:
                 continue
             steps, mean, se = curve
-            ax.plot(steps, mean, label=f"{variant} ({len(group)})")
-            ax.fill_between(steps, mean - se, mean + se, alpha=0.2)
+            ax.plot(steps, mean, label=f"{variant} ({len(group)})", color=colors[variant])
+            ax.fill_between(steps, mean - se, mean + se, alpha=0.2, color=colors[variant])
         ax.set(title=dataset, xlabel="TD3+BC gradient steps", ylabel="normalised score")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
@@ -874,6 +882,7 @@ def plot_diagnostics(records: list[dict[str, Any]], out_dir: pathlib.Path) -> li
               ("residual_positive_frac", "fraction of residuals > 0"))
     paths = []
     cells = _by_cell(records)
+    colors = variant_colors(_variants(records))
     for dataset in sorted({d for d, _ in cells}):
         groups = [(v, g) for (d, v), g in sorted(cells.items(), key=lambda item: _variant_rank(item[0][1]))
                   if d == dataset and any(r.get("effective_dim") for r in g)]
@@ -885,8 +894,8 @@ def plot_diagnostics(records: list[dict[str, Any]], out_dir: pathlib.Path) -> li
                 curve = _mean_curve(group, key, "steps", "values")
                 if curve is not None:
                     steps, mean, se = curve
-                    ax.plot(steps, mean, label=variant)
-                    ax.fill_between(steps, mean - se, mean + se, alpha=0.2)
+                    ax.plot(steps, mean, label=variant, color=colors[variant])
+                    ax.fill_between(steps, mean - se, mean + se, alpha=0.2, color=colors[variant])
             ax.set(xlabel="pretraining steps", ylabel=label)
             ax.grid(alpha=0.3)
         axes[1].axhline(0.0, color="black", lw=0.8)
@@ -897,12 +906,14 @@ def plot_diagnostics(records: list[dict[str, Any]], out_dir: pathlib.Path) -> li
 
 
 def plot_profiles(taus: np.ndarray, profiles: dict[str, np.ndarray], bands: dict[str, np.ndarray],
-                  out_dir: pathlib.Path) -> pathlib.Path:
-    """``profiles.png``: rliable's performance profiles with their 95% bands."""
+                  out_dir: pathlib.Path, colors: dict[str, Any] | None = None) -> pathlib.Path:
+    """``profiles.png``: rliable's performance profiles with their 95% bands, in ``colors`` (by default
+    :func:`variant_colors` of the profiled variants; the report passes the curves' colours)."""
     fig, ax = _pyplot().subplots(figsize=(6.4, 4.2))
+    colors = colors or variant_colors(sorted(profiles, key=_variant_rank))
     for variant, profile in profiles.items():
-        ax.plot(taus, profile, label=variant)
-        ax.fill_between(taus, bands[variant][0], bands[variant][1], alpha=0.15)
+        ax.plot(taus, profile, label=variant, color=colors[variant])
+        ax.fill_between(taus, bands[variant][0], bands[variant][1], alpha=0.15, color=colors[variant])
     ax.set(xlabel="normalised score τ", ylabel="fraction of runs with score > τ", ylim=(0, 1.02))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -995,7 +1006,8 @@ def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_d
     drawn: list[pathlib.Path] = []
     if statistics is not None and plots:
         drawn += plot_learning_curves(records, out) + plot_diagnostics(records, out)
-        drawn.append(plot_profiles(statistics["taus"], statistics["profiles"], statistics["bands"], out))
+        drawn.append(plot_profiles(statistics["taus"], statistics["profiles"], statistics["bands"], out,
+                                   colors=variant_colors(_variants(records))))
         if statistics["improvement"]:
             drawn.append(plot_improvement(statistics["improvement"], out))
     cards = add_source_versions(load_dataset_cards(results_root, protocol), records, results_root)
