@@ -906,11 +906,10 @@ def plot_diagnostics(records: list[dict[str, Any]], out_dir: pathlib.Path) -> li
 
 
 def plot_profiles(taus: np.ndarray, profiles: dict[str, np.ndarray], bands: dict[str, np.ndarray],
-                  out_dir: pathlib.Path, colors: dict[str, Any] | None = None) -> pathlib.Path:
-    """``profiles.png``: rliable's performance profiles with their 95% bands, in ``colors`` (by default
-    :func:`variant_colors` of the profiled variants; the report passes the curves' colours)."""
+                  out_dir: pathlib.Path, colors: dict[str, Any]) -> pathlib.Path:
+    """``profiles.png``: rliable's performance profiles with their 95% bands, each variant in its colour of
+    ``colors`` (:func:`variant_colors`, as in the curves)."""
     fig, ax = _pyplot().subplots(figsize=(6.4, 4.2))
-    colors = colors or variant_colors(sorted(profiles, key=_variant_rank))
     for variant, profile in profiles.items():
         ax.plot(taus, profile, label=variant, color=colors[variant])
         ax.fill_between(taus, bands[variant][0], bands[variant][1], alpha=0.15, color=colors[variant])
@@ -1007,7 +1006,7 @@ def write_report(protocol: str, results_root: str | os.PathLike = RESULTS, out_d
     if statistics is not None and plots:
         drawn += plot_learning_curves(records, out) + plot_diagnostics(records, out)
         drawn.append(plot_profiles(statistics["taus"], statistics["profiles"], statistics["bands"], out,
-                                   colors=variant_colors(_variants(records))))
+                                   variant_colors(_variants(records))))
         if statistics["improvement"]:
             drawn.append(plot_improvement(statistics["improvement"], out))
     cards = add_source_versions(load_dataset_cards(results_root, protocol), records, results_root)

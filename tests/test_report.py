@@ -429,13 +429,13 @@ def test_a_longer_protocol_gets_its_scores_and_paired_gaps_at_each_50k_steps(tmp
 
 def test_each_variant_keeps_one_colour_of_its_own_in_the_plots(tmp_path: pathlib.Path, monkeypatch) -> None:
     """11 variants (the ablations' count): matplotlib's default cycle repeats after 10, so two would share a colour."""
+    from matplotlib.colors import to_rgba
+
     variants = ["td3bc", "simsr_rs_ebs", "simsr_rs_ebs_paper", *(f"simsr_rs_tau{t}" for t in (0.5, 0.55, 0.6, 0.65, 0.7)),
                 *(f"simsr_rs_cr{c}" for c in (1, 0.1, 0.01))]
     protocol = _protocol(variants)
     records = [write_cell(tmp_path, protocol, "a-medium-v5", v, 0, 10.0 + i, None if v == "td3bc" else 100.0 + i)
                for i, v in enumerate(variants)]
-    from matplotlib.colors import to_rgba
-
     figures = []
     monkeypatch.setattr(report, "_save", lambda fig, path: figures.append(fig) or path)
     report.plot_learning_curves(records, tmp_path)
@@ -449,3 +449,4 @@ def test_each_variant_keeps_one_colour_of_its_own_in_the_plots(tmp_path: pathlib
             drawn = {line.get_label().split(" (")[0]: to_rgba(line.get_color()) for line in lines}
             assert len(drawn) == (11 if ax is figures[0].axes[0] else 10)  # td3bc has no pretraining curves
             assert drawn == {v: to_rgba(colors[v]) for v in drawn}  # the same colour for a variant in every panel
+    report._pyplot().close("all")
