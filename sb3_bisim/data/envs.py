@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gymnasium as gym
+
 
 @dataclass(frozen=True)
 class EnvInfo:
@@ -63,3 +65,22 @@ def reference_scores(env_id: str | None) -> tuple[float, float] | None:
     """D4RL's (min, max) reference returns for an env id such as ``Hopper-v5`` or ``hopper-medium-v2``."""
     info = env_info(env_id)
     return None if info is None else info.ref_scores
+
+
+def file_env_id_problem(env_id: str) -> str | None:
+    """Why an env id read from a data or run file may not reach ``gym.make``, or None when it may.
+
+    ``gym.make("module:Env-v0")`` imports ``module`` first, so an id from a file that names a module would run that
+    module's code; only a registered id without a module part is accepted. An id the caller gives (the command line,
+    code) may still name a module, as Gymnasium allows: this check is for ids that come from files.
+
+    :param env_id: the id as the file stores it
+    :return: what is wrong with it, in words, or None
+    """
+    if ":" in env_id:
+        return f"a registered Gymnasium env id without a module part, got {env_id[:80]!r} (an id 'module:Env' " \
+               "would import that module, running its code: name the module's env on the command line instead)"
+    if env_id not in gym.registry:
+        return (f"a registered Gymnasium env id (such as 'Hopper-v5'), got {env_id[:80]!r}, which is not registered "
+                "(import the package that registers it before loading)")
+    return None

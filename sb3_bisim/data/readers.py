@@ -29,6 +29,7 @@ import h5py
 import numpy as np
 
 from sb3_bisim.data.dataset import OfflineDataset, check_dtype, check_flags
+from sb3_bisim.data.envs import file_env_id_problem
 from sb3_bisim.data.paths import (
     D4RL_REQUIRED_KEYS,
     HDF5_SUFFIXES,
@@ -179,6 +180,7 @@ def _parse_own_metadata(text: Any, source: str, key: str) -> dict[str, Any]:
     """Our metadata record (written by ``save_dataset``), with the type of every field it uses checked."""
     meta = _parse_json_object(text, source, key)
     _check_field(meta, "env_id", (str,), "a string or null", source, key)
+    _check_file_env_id(meta.get("env_id"), source, f"{key}', field 'env_id")
     for field in ("ref_min_score", "ref_max_score"):
         _check_field(meta, field, (int, float), "a number or null", source, key)
     for field in ("action_low", "action_high"):
@@ -626,7 +628,15 @@ def _minari_env_id(meta: dict[str, Any], source: str) -> str | None:
     env_id = spec.get("id") if isinstance(spec, dict) else None
     if env_id is not None and not isinstance(env_id, str):
         raise _fail(source, "env_spec", f"an env spec whose 'id' is a string, got {type(env_id).__name__} {env_id!r}")
+    _check_file_env_id(env_id, source, "env_spec', field 'id")
     return env_id
+
+
+def _check_file_env_id(env_id: str | None, source: str, key: str) -> None:
+    """Refuse an env id read from a file that ``gym.make`` would not take without running code (a module part)."""
+    problem = None if not env_id else file_env_id_problem(env_id)
+    if problem is not None:
+        raise _fail(source, key, problem)
 
 
 def _space_bound(space: Any, which: str) -> list[float] | None:
