@@ -27,4 +27,9 @@ class OutputExistsError(SB3BisimError, FileExistsError):
     """An output that must not be overwritten already exists."""
 
 
-__all__ = ["DatasetError", "ModelFileError", "OutputExistsError", "SB3BisimError", "UnsafeFileError"]
+class TrainingDivergedError(SB3BisimError, FloatingPointError):
+    """A loss or a weight became NaN or infinite during training: the run stops, naming the step."""
+
+
+__all__ = ["DatasetError", "ModelFileError", "OutputExistsError", "SB3BisimError", "TrainingDivergedError",
+           "UnsafeFileError"]

@@ -11,6 +11,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+from sb3_bisim.checks import check_finite_tensors, check_number
 from sb3_bisim.errors import ModelFileError, UnsafeFileError
 from sb3_bisim.safe_load import activation_classes, class_path, resolve_class
 from sb3_bisim.utils import atomic_torch_save
@@ -27,6 +28,8 @@ class ObservationNormalizer(th.nn.Module):
         if mean_t.shape != (obs_dim,) or std_t.shape != (obs_dim,):
             raise ValueError(f"observation statistics: expected mean and std of shape ({obs_dim},), "
                              f"got {tuple(mean_t.shape)} and {tuple(std_t.shape)}")
+        if not (th.isfinite(mean_t).all() and th.isfinite(std_t).all()):
+            raise ValueError("observation statistics: expected finite mean and std, got NaN or infinity")
         if not th.all(std_t > 0):
             raise ValueError("observation statistics: expected std > 0 everywhere")
         self.register_buffer("mean", mean_t.clone())
@@ -98,7 +101,46 @@ def read_encoder_file(path: str | os.PathLike, file_format: str = _ENCODER_FORMA
     for key in ("config", "state_dict"):
         if not isinstance(payload.get(key), dict):
             raise ModelFileError(f"{path}: key '{key}': expected a dict, the file is corrupt")
+    if payload.get("target_state_dict") is not None and not isinstance(payload["target_state_dict"], dict):
+        raise ModelFileError(f"{path}: key 'target_state_dict': expected a dict or nothing, the file is corrupt")
+    for key in ("state_dict", "target_state_dict"):
+        try:
+            check_finite_tensors(payload.get(key) or {}, f"{path}: key '{key}'")
+        except ValueError as error:
+            raise ModelFileError(str(error)) from None
+    _check_sizes(payload["config"], path)
     return payload
+
+
+#: the integer sizes an encoder file's config may hold, with the largest value accepted (far above any real encoder,
+#: low enough that a bad file cannot ask for terabytes of weights)
+_SIZE_LIMITS = {"features_dim": 65536, "net_arch": 65536, "observation_shape": 1 << 20, "n_filters": 4096,
+                "n_layers": 64}
+#: the longest lists accepted for ``net_arch`` and ``observation_shape``
+_MAX_LAYERS, _MAX_DIMS = 64, 4
+
+
+def _check_sizes(config: dict[str, Any], path: str) -> None:
+    """Each integer size in an encoder file's config is an integer in [1, its limit]; lists of them not too long."""
+    for key, limit in _SIZE_LIMITS.items():
+        if key not in config:
+            continue
+        value = config[key]
+        is_list = key in ("net_arch", "observation_shape")
+        longest = _MAX_LAYERS if key == "net_arch" else _MAX_DIMS
+        if is_list and (not isinstance(value, list) or not 1 <= len(value) <= longest):
+            raise ModelFileError(f"{path}: key 'config.{key}': expected a list of 1 to {longest} integers, got "
+                                 f"{value!r:.80}")
+        try:
+            for item in value if is_list else [value]:
+                check_number(f"{path}: key 'config.{key}'", item, low=1, high=limit, integer=True)
+        except ValueError as error:
+            raise ModelFileError(str(error)) from None
+    for key in ("obs_mean", "obs_std"):
+        values = config.get(key)
+        if values is not None and (not isinstance(values, list) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in values)):
+            raise ModelFileError(f"{path}: key 'config.{key}': expected a list of finite numbers, got {values!r:.80}")
 
 
 def _feature_stat(values: Any, features_dim: int, key: str) -> list[float] | None:

@@ -9,7 +9,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "sb3_bisim"
 
 #: layers from the bottom up: a module may import from its own layer (without circles) or from lower ones only
 LAYERS = (
-    ("sb3_bisim.version", "sb3_bisim.errors", "sb3_bisim.utils", "sb3_bisim.safe_load"),
+    ("sb3_bisim.version", "sb3_bisim.errors", "sb3_bisim.checks", "sb3_bisim.utils", "sb3_bisim.safe_load"),
     ("sb3_bisim.data.paths", "sb3_bisim.data.envs"),
     ("sb3_bisim.data.dataset",),
     ("sb3_bisim.data",),  # readers, writers, formats, registry, generation, loading (and the package itself)

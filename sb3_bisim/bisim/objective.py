@@ -18,6 +18,7 @@ import numpy as np
 import torch as th
 
 from sb3_bisim.bisim.losses import mico_loss, simsr_loss
+from sb3_bisim.checks import check_number
 from sb3_bisim.data.dataset import OfflineDataset
 
 #: the bisimulation objectives (:class:`BisimObjective`)
@@ -132,6 +133,9 @@ class BisimObjective:
         if divisor <= 0.0:
             raise ValueError(f"{source}: key 'rewards': expected rewards that are not all equal to normalise them "
                              f"({reward_scaling}), got the constant {rewards[0]!r}; use reward_scaling=None")
+        check_number("beta", beta, low=0.0)
+        if reward_scale is not None:
+            check_number("reward_scale", reward_scale, low=0.0)
         if reward_scale is None:
             # RS (Algorithm 1): c_r = 1 - gamma bounds the fixed point by c_r (R_max - R_min) / (1 - c_k) = 1
             reward_scale = 1.0 - gamma if reward_scaling is not None else 1.0

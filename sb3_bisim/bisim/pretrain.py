@@ -44,9 +44,10 @@ from sb3_bisim.bisim.representation_losses import (
     inverse_loss,
     random_amplitude_scaling,
 )
+from sb3_bisim.checks import check_number
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.loading import as_dataset
-from sb3_bisim.errors import ModelFileError
+from sb3_bisim.errors import ModelFileError, TrainingDivergedError
 from sb3_bisim.extractors import BisimEncoder
 from sb3_bisim.utils import atomic_torch_save, make_logger
 
@@ -185,10 +186,9 @@ class BisimPretrainer:
             raise ValueError(f"dynamics_target={dynamics_target!r} applies with latent_dynamics=True only (it chooses "
                              "the dynamics model's next latent)")
         self.dynamics_target = dynamics_target
-        if batch_size <= 0 or not 0.0 < target_update <= 1.0:
-            raise ValueError(f"expected batch_size > 0 and target_update in (0, 1], got {batch_size} and {target_update}")
-        if not learning_rate >= 0.0:  # 0 is allowed: the encoder keeps its initial weights (a control)
-            raise ValueError(f"learning_rate: expected a number >= 0, got {learning_rate!r}")
+        check_number("batch_size", batch_size, low=1, integer=True)
+        check_number("target_update", target_update, low=0.0, high=1.0, low_open=True)
+        check_number("learning_rate", learning_rate, low=0.0)  # 0: the encoder keeps its initial weights (a control)
         n_terminals = int(np.count_nonzero(dataset.terminals))
         if self.objective.name == "mico" and not terminal_mask and terminal_next_state == "true" and n_terminals:
             warnings.warn(_MICO_TERMINAL_WARNING.format(source=dataset.source, n_terminals=n_terminals), UserWarning,
@@ -378,7 +378,9 @@ class BisimPretrainer:
 
     def save_checkpoint(self, path: str | os.PathLike) -> None:
         """Write encoder, target, heads, optimisers, step and RNG state to ``path`` (atomically; the old file is
-        replaced)."""
+        replaced). Refused with ``TrainingDivergedError`` when a loss since the last check is not finite, so that the
+        last good checkpoint stays."""
+        self._check_finite_losses()
         payload = {
             "format": _CHECKPOINT_FORMAT,
             "settings": self._settings(),
@@ -461,11 +463,13 @@ class BisimPretrainer:
         residual_sum = th.zeros((), device=self.device)
         self._part_sums: dict[str, th.Tensor] = {}
         n_since_log = 0
+        self._recent_losses: list[th.Tensor] = []
         while self.num_timesteps < steps:
             loss, residual = self.train_step()
             self.num_timesteps += 1
             # running sums on the device: no host sync per step on CUDA
             loss_sum += loss
+            self._recent_losses.append(loss.detach())
             if residual is not None:
                 residual_sum += residual.mean()
             for part, value in self.loss_parts.items():
@@ -497,7 +501,20 @@ class BisimPretrainer:
             k: v.detach().clone() for k, v in self.target_encoder.state_dict().items()}
         return self.encoder
 
+    def _check_finite_losses(self) -> None:
+        """Raise ``TrainingDivergedError`` naming the first step since the last check whose loss is not finite."""
+        recent, self._recent_losses = getattr(self, "_recent_losses", []), []
+        if not recent:
+            return
+        finite = th.isfinite(th.stack(recent))
+        if not bool(finite.all()):
+            step = self.num_timesteps - len(recent) + 1 + int(th.nonzero(~finite)[0, 0])
+            raise TrainingDivergedError(f"{self.dataset.source}: pretraining diverged: the {self.objective.name} loss "
+                                        f"is NaN or infinite at step {step}; nothing after the last checkpoint is "
+                                        "kept (try a smaller learning_rate, or reward_scaling)")
+
     def _dump_logs(self, loss_sum: th.Tensor, residual_sum: th.Tensor, n: int) -> None:
+        self._check_finite_losses()
         if n == 0:
             return
         mean_loss = float(loss_sum) / n

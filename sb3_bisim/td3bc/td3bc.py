@@ -27,8 +27,10 @@ from torch.nn import functional as F
 from sb3_bisim.bisim.objective import BisimObjective
 from sb3_bisim.bisim.pretrain import pretrain_encoder
 from sb3_bisim.buffers import OfflineReplayBuffer
+from sb3_bisim.checks import check_number
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.loading import as_dataset
+from sb3_bisim.errors import TrainingDivergedError
 from sb3_bisim.extractors import BisimEncoder, NormalizedFlattenExtractor
 from sb3_bisim.safe_load import add_safe_description, read_model_zip, safe_custom_objects
 from sb3_bisim.utils import write_file_atomically
@@ -180,6 +182,9 @@ class TD3BC(TD3):
             policy_kwargs.setdefault("optimizer_kwargs", {"fused": True})
         if reward_scaling not in REWARD_SCALINGS:
             raise ValueError(f"TD3BC: reward_scaling: expected one of {REWARD_SCALINGS}, got {reward_scaling!r}")
+        _check_settings(learning_rate=learning_rate, batch_size=batch_size, tau=tau, gamma=gamma, alpha=alpha,
+                        policy_delay=policy_delay, target_policy_noise=target_policy_noise,
+                        target_noise_clip=target_noise_clip, observation_eps=observation_eps)
         self.alpha = alpha
         self.reward_scaling = reward_scaling
         self.normalize_observations = normalize_observations
@@ -269,8 +274,37 @@ class TD3BC(TD3):
         """
         pending = self.__dict__.get("_train_logs")
         if pending is not None and pending:
+            self._raise_if_diverged(pending)
             pending.flush(self._logger)
         return self._logger
+
+    def _raise_if_diverged(self, pending: _PendingMeans) -> None:
+        """``TrainingDivergedError`` naming the first gradient step whose pending loss is NaN or infinite (the
+        pending values are then dropped)."""
+        bad = pending.first_non_finite()
+        if bad is None:
+            return
+        pending.clear()
+        group, row, rows = bad
+        if group == "critic":  # one entry per gradient step
+            step = self._n_updates - rows + row + 1
+        else:  # one entry per actor update, every policy_delay steps
+            last = self._n_updates - self._n_updates % self.policy_delay
+            step = last - (rows - 1 - row) * self.policy_delay
+        raise TrainingDivergedError(f"{type(self).__name__}: training diverged: the {group} loss is NaN or infinite at "
+                                    f"gradient step {step}; the model is not saved (the last checkpoint, if any, is "
+                                    "from before it). Check the dataset and the encoder, or lower the learning rate")
+
+    def check_finite(self) -> None:
+        """Raise :class:`~sb3_bisim.errors.TrainingDivergedError` when a loss since the last log, or a weight of the
+        policy, is NaN or infinite (``learn`` calls it at its end; call it before saving a checkpoint)."""
+        pending = self.__dict__.get("_train_logs")
+        if pending:
+            self._raise_if_diverged(pending)
+        for name, tensor in self.policy.state_dict().items():
+            if tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
+                raise TrainingDivergedError(f"{type(self).__name__}: the policy's {name!r} holds NaN or infinity "
+                                            f"after {self._n_updates} gradient steps; the model is not saved")
 
     def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
         # SB3's, on the logger itself: reading ``self.logger`` every step would sync the device every step
@@ -572,7 +606,7 @@ class TD3BC(TD3):
         """
         if self.dataset is None:
             raise RuntimeError("TD3BC has no dataset to learn from: call model.set_dataset(dataset) after TD3BC.load")
-        return super().learn(
+        super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
             log_interval=log_interval,
@@ -580,6 +614,8 @@ class TD3BC(TD3):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+        self.check_finite()  # a run never ends quietly with NaN weights
+        return self
 
     def save(self, path: str | os.PathLike | Any, exclude: Iterable[str] | None = None,
              include: Iterable[str] | None = None) -> None:
@@ -669,6 +705,28 @@ _TRAIN_LOG_KEYS: dict[str, tuple[str, ...]] = {
 _CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
 
 
+#: the numeric settings of TD3BC and their ranges (keyword arguments of :func:`~sb3_bisim.checks.check_number`)
+_SETTING_RANGES: dict[str, dict[str, Any]] = {
+    "learning_rate": dict(low=0.0),
+    "batch_size": dict(low=1, integer=True),
+    "tau": dict(low=0.0, high=1.0),
+    "gamma": dict(low=0.0, high=1.0),
+    "alpha": dict(low=0.0),
+    "policy_delay": dict(low=1, integer=True),
+    "target_policy_noise": dict(low=0.0),
+    "target_noise_clip": dict(low=0.0),
+    "observation_eps": dict(low=0.0, low_open=True),
+}
+
+
+def _check_settings(**settings: Any) -> None:
+    """Each numeric setting is a finite number in its range (a learning-rate schedule is not checked here)."""
+    for name, value in settings.items():
+        if name == "learning_rate" and callable(value):
+            continue
+        check_number(f"TD3BC: {name}", value, **_SETTING_RANGES[name])
+
+
 def compile_options(compile: bool | dict[str, Any], device: th.device) -> dict[str, Any]:
     """The ``torch.compile`` keyword arguments of ``compile=``: on CUDA ``mode="reduce-overhead"`` unless given."""
     options = dict(compile) if isinstance(compile, dict) else {}
@@ -706,6 +764,23 @@ class _PendingMeans:
         if len(recent) >= self.chunk:
             self._chunks[group].append(th.stack(recent))
             recent.clear()
+
+    def clear(self) -> None:
+        """Drop the pending values."""
+        for group in self.keys:
+            self._chunks[group], self._recent[group] = [], []
+
+    def first_non_finite(self) -> tuple[str, int, int] | None:
+        """``(group, row, rows)`` of the first pending entry holding NaN or infinity (of ``rows`` pending in that
+        group), or None; the values stay pending."""
+        for group, names in self.keys.items():
+            parts = self._chunks[group] + ([th.stack(self._recent[group])] if self._recent[group] else [])
+            if not parts:
+                continue
+            finite = th.isfinite(th.cat(parts).reshape(-1, len(names))).all(dim=1)
+            if not bool(finite.all()):
+                return group, int(th.nonzero(~finite)[0, 0]), len(finite)
+        return None
 
     def flush(self, logger: Logger) -> None:
         """Record the pending values into ``logger`` with ``record_mean``, in the order they were added."""
