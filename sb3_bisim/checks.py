@@ -6,6 +6,7 @@ written the other way round (``if not low <= value: raise``) and test finiteness
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -13,7 +14,10 @@ from typing import Any
 import numpy as np
 import torch as th
 
-__all__ = ["check_finite_tensors", "check_number"]
+__all__ = ["MAX_JSON_DEPTH", "check_finite_tensors", "check_number", "parse_json"]
+
+#: the deepest nesting of lists and objects accepted in a JSON record read from a file (ours nest a few levels)
+MAX_JSON_DEPTH = 32
 
 
 def check_number(name: str, value: Any, *, low: float | None = None, high: float | None = None,
@@ -56,3 +60,34 @@ def check_finite_tensors(tensors: Mapping[str, Any], where: str) -> None:
             raise ValueError(f"{where}, entry {str(key)[:80]!r}: expected a tensor, got {type(tensor).__name__}")
         if (tensor.is_floating_point() or tensor.is_complex()) and not bool(th.isfinite(tensor).all()):
             raise ValueError(f"{where}, entry {str(key)[:80]!r}: expected finite values, got NaN or infinity")
+
+
+def parse_json(text: str | bytes, where: str) -> Any:
+    """Parse JSON read from a file; ``ValueError`` naming ``where`` when it is not UTF-8 JSON or nests too deep.
+
+    :param text: the file's text (or bytes, decoded as UTF-8)
+    :param where: the file and key, for the message (``"run.json"``, ``"file.hdf5: key 'metadata/sb3_bisim'"``)
+    :return: the parsed value, nested at most :data:`MAX_JSON_DEPTH` levels
+    """
+    try:
+        if isinstance(text, bytes):
+            text = text.decode("utf-8")
+        value = json.loads(text)
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{where}: expected JSON in UTF-8, got undecodable bytes ({error.reason})") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{where}: expected JSON, got invalid JSON ({error})") from None
+    except RecursionError:
+        raise ValueError(f"{where}: expected JSON nested at most {MAX_JSON_DEPTH} levels, got deeper") from None
+    _check_depth(value, where)
+    return value
+
+
+def _check_depth(value: Any, where: str) -> None:
+    level = [value]
+    for _ in range(MAX_JSON_DEPTH):
+        level = [child for item in level if isinstance(item, (list, dict))
+                 for child in (item.values() if isinstance(item, dict) else item)]
+        if not level:
+            return
+    raise ValueError(f"{where}: expected JSON nested at most {MAX_JSON_DEPTH} levels, got deeper")

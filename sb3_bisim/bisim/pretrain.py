@@ -44,7 +44,7 @@ from sb3_bisim.bisim.representation_losses import (
     inverse_loss,
     random_amplitude_scaling,
 )
-from sb3_bisim.checks import check_number
+from sb3_bisim.checks import check_finite_tensors, check_number
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.loading import as_dataset
 from sb3_bisim.errors import ModelFileError, TrainingDivergedError
@@ -407,27 +407,40 @@ class BisimPretrainer:
                              f"{type(error).__name__}") from error
         if not isinstance(state, dict) or state.get("format") != _CHECKPOINT_FORMAT:
             raise ModelFileError(f"{path}: not a pretraining checkpoint (expected format '{_CHECKPOINT_FORMAT}')")
-        saved = state["settings"]
+        saved = state.get("settings")
         if isinstance(saved, dict) and isinstance(saved.get("objective"), dict) and self.is_bisimulation:
             # checkpoints from before terminal_next_state existed bootstrapped through the true next states
             saved["objective"].setdefault("terminal_next_state", "true")
         if saved != self._settings():
-            raise ModelFileError(f"{path}: the checkpoint was made with other settings; remove it or pass another "
-                             f"checkpoint_path.\n  checkpoint: {saved}\n  this run:   {self._settings()}")
+            differ = sorted(k for k in self._settings() if not isinstance(saved, dict) or saved.get(k) != self._settings()[k])
+            raise ModelFileError(f"{path}: the checkpoint was made with other settings ({', '.join(differ)} differ); "
+                                 "remove it or pass another checkpoint_path")
         try:
-            self.encoder.load_state_dict(state["encoder"])
-            if self.target_encoder is not None:
-                self.target_encoder.load_state_dict(state["target_encoder"])
-            if len(self.heads):
-                self.heads.load_state_dict(state["heads"])
-            if self.dynamics_optimizer is not None:
-                self.dynamics_optimizer.load_state_dict(state["dynamics_optimizer"])
-        except (KeyError, RuntimeError) as error:
-            raise ModelFileError(f"{path}: the checkpoint's weights do not fit this pretrainer: {error!r}") from error
+            self._load_checkpoint_state(state, path)
+        except (KeyError, RuntimeError, TypeError, ValueError, AttributeError) as error:
+            raise ModelFileError(f"{path}: the checkpoint's state does not fit this pretrainer: {error!r:.300}") from None
+
+    def _load_checkpoint_state(self, state: dict[str, Any], path: str) -> None:
+        """Take the weights, optimisers, generator, step and loss history of a checkpoint, each checked."""
+        for key in ("encoder", "target_encoder", "heads"):
+            if isinstance(state.get(key), dict):
+                check_finite_tensors(state[key], f"{path}: key '{key}'")
+        self.encoder.load_state_dict(state["encoder"])
+        if self.target_encoder is not None:
+            self.target_encoder.load_state_dict(state["target_encoder"])
+        if len(self.heads):
+            self.heads.load_state_dict(state["heads"])
+        if self.dynamics_optimizer is not None:
+            self.dynamics_optimizer.load_state_dict(state["dynamics_optimizer"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"].cpu())
-        self.num_timesteps = int(state["num_timesteps"])
-        self.loss_history = [(int(step), float(loss)) for step, loss in state["loss_history"]]
+        num_timesteps = check_number(f"{path}: key 'num_timesteps'", state["num_timesteps"], low=0, integer=True)
+        history = state["loss_history"]
+        if not isinstance(history, list) or not all(isinstance(item, (list, tuple)) and len(item) == 2 for item in history):
+            raise ValueError(f"{path}: key 'loss_history': expected a list of (step, loss) pairs")
+        self.loss_history = [(int(check_number(f"{path}: key 'loss_history'", step, low=0, integer=True)),
+                              float(check_number(f"{path}: key 'loss_history'", loss))) for step, loss in history]
+        self.num_timesteps = int(num_timesteps)
 
     # ------------------------------------------------------------------ the loop
     def learn(

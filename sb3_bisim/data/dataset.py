@@ -70,6 +70,8 @@ def _real_or_none(value: Any, source: str, key: str) -> float | None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise DatasetError(f"{source}: key '{key}': expected a number or null, got {type(value).__name__} {value!r}")
+    if not np.isfinite(value):
+        raise DatasetError(f"{source}: key '{key}': expected a finite number or null, got {value!r}")
     return float(value)
 
 
@@ -150,6 +152,10 @@ class OfflineDataset:
             refs = reference_scores(self.env_id)
             if refs is not None:
                 self.ref_min_score, self.ref_max_score = refs
+        if None not in (self.ref_min_score, self.ref_max_score) and not self.ref_min_score < self.ref_max_score:
+            raise DatasetError(f"{self.source}: keys 'ref_min_score', 'ref_max_score': expected min < max (the "
+                               f"normalised score divides by their difference), got {self.ref_min_score!r} and "
+                               f"{self.ref_max_score!r}")
         self.validate()
         act_dim = self.actions.shape[1]
         self.action_low = _bound(self.action_low, np.minimum(-1.0, self.actions.min(axis=0)), act_dim, self.source,

@@ -28,6 +28,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from sb3_bisim.checks import parse_json
 from sb3_bisim.data.dataset import OfflineDataset, check_dtype, check_flags
 from sb3_bisim.data.envs import file_env_id_problem
 from sb3_bisim.data.paths import (
@@ -162,15 +163,10 @@ def _check_field(record: dict[str, Any], field: str, types: tuple[type, ...], ex
 
 
 def _parse_json_object(text: Any, source: str, key: str) -> dict[str, Any]:
-    if isinstance(text, bytes):
-        try:
-            text = text.decode("utf-8")
-        except UnicodeDecodeError as error:
-            raise _fail(source, key, f"a JSON object in UTF-8, got undecodable bytes ({error})") from None
     try:
-        meta = json.loads(str(text))
-    except json.JSONDecodeError as error:
-        raise _fail(source, key, f"a JSON object, got invalid JSON ({error})") from None
+        meta = parse_json(text if isinstance(text, bytes) else str(text), f"{source}: key '{key}'")
+    except ValueError as error:
+        raise DatasetError(str(error).replace(": expected JSON", ": expected a JSON object", 1)) from None
     if not isinstance(meta, dict):
         raise _fail(source, key, f"a JSON object, got a JSON {type(meta).__name__}")
     return meta
@@ -622,8 +618,8 @@ def _minari_env_id(meta: dict[str, Any], source: str) -> str | None:
     spec = meta.get("env_spec")
     if isinstance(spec, str):
         try:
-            spec = json.loads(spec)
-        except json.JSONDecodeError:
+            spec = parse_json(spec, source)
+        except ValueError:
             return None
     env_id = spec.get("id") if isinstance(spec, dict) else None
     if env_id is not None and not isinstance(env_id, str):
@@ -642,8 +638,8 @@ def _check_file_env_id(env_id: str | None, source: str, key: str) -> None:
 def _space_bound(space: Any, which: str) -> list[float] | None:
     if isinstance(space, str):
         try:
-            space = json.loads(space)
-        except json.JSONDecodeError:
+            space = parse_json(space, "action_space")
+        except ValueError:
             return None
     if isinstance(space, dict) and space.get("type") == "Box":
         return space.get(which)
