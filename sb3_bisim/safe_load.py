@@ -9,6 +9,12 @@ of the pickle string it describes. ``TD3BC.load`` rebuilds those entries from th
 a pickled entry that is not described, or that differs from the one described, is refused with
 :class:`~sb3_bisim.errors.UnsafeFileError`, which says how to opt in to SB3's pickle loading.
 
+The JSON itself is checked too, with :class:`~sb3_bisim.errors.ModelFileError` naming the field refused: every value
+rebuilt from the description must be written in the pickle it describes (read with ``pickletools``, never
+unpickled), so that a description edited alone is found; every attribute of ``data`` must be one the algorithm's
+``save`` writes, of its type and range (:func:`check_fields`, the guard that holds when a whole file is forged); and
+since version 2 the description holds the sha256 of every field, which finds a field edited by mistake.
+
 Nothing here imports the classes it allows: they are named by dotted path and imported only once a name is found
 in the allowlist, so that this module sits at the bottom of the package's layers.
 """
@@ -24,9 +30,11 @@ import importlib
 import inspect
 import io
 import json
+import math
 import os
+import pickletools
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -39,7 +47,9 @@ from sb3_bisim.errors import ModelFileError, UnsafeFileError
 #: the zip entry ``TD3BC.save`` adds beside SB3's ``data``: a JSON description of the pickled entries of ``data``
 SAFE_DATA_ENTRY = "sb3_bisim_safe_data.json"
 SAFE_DATA_FORMAT = "sb3_bisim.safe_data"
-SAFE_DATA_VERSION = 1
+SAFE_DATA_VERSION = 2
+#: the versions ``load`` reads: 1 has no digests of the fields (written before they were added)
+_READ_VERSIONS = (1, 2)
 #: how a caller opts in to SB3's pickle loading, quoted in every refusal
 OPT_IN = ("if you trust the file, opt in to running its pickles: TD3BC.load(path, allow_pickle=True), "
           "or --allow-pickle on the command line")
@@ -341,11 +351,280 @@ def decode(value: Any, aliases: Mapping[str, type], source: str, entry: str) -> 
 
 
 # ---------------------------------------------------------------------------------------------------------------------
+# agreement of a description with its pickle, read with pickletools: nothing is unpickled or imported
+
+
+def _literal(value: str | bytes | bytearray | int | float) -> tuple[str, Any]:
+    if isinstance(value, bytes | bytearray):
+        return "b", bytes(value)
+    return (type(value).__name__, value.hex()) if type(value) is float else (type(value).__name__, value)
+
+
+def _pickle_literals(serialized: str) -> set[tuple[str, Any]]:
+    """The strings, bytes and numbers written in a pickle (its opcodes' arguments), or none when it is malformed."""
+    try:
+        ops = pickletools.genops(base64.b64decode(serialized, validate=True))
+        return {_literal(arg) for _, arg, _ in ops if type(arg) in (str, bytes, bytearray, int, float)}
+    except (ValueError, EOFError, binascii.Error):
+        return set()
+
+
+def _array_literals(array: np.ndarray) -> Iterator[set[tuple[str, Any]]]:
+    if array.size:  # numpy pickles the raw bytes of an array, in C or in Fortran order
+        yield {("b", array.tobytes(order="C")), ("b", array.tobytes(order="F"))}
+
+
+def _expected_literals(value: Any) -> Iterator[set[tuple[str, Any]]]:
+    """For each part of a rebuilt value, the literals one of which any pickle of that value holds."""
+    if value is None or type(value) is bool:
+        return
+    if isinstance(value, type):
+        yield {("str", value.__module__)}
+        yield {("str", value.__qualname__)}
+    elif type(value) in (str, int, float):
+        yield {_literal(value)}
+    elif isinstance(value, np.ndarray | np.generic):
+        yield from _array_literals(np.asarray(value))
+    elif type(value) is spaces.Box:
+        yield from _array_literals(value.low)
+        yield from _array_literals(value.high)
+    elif isinstance(value, TrainFreq):
+        yield {("int", value.frequency)}
+        yield {("str", TrainFrequencyUnit(value.unit).value)}
+    elif isinstance(value, th.device):
+        yield {("str", value.type)}
+    elif type(value) is dict:
+        for key, item in value.items():
+            yield {("str", key)}
+            yield from _expected_literals(item)
+    elif isinstance(value, list | tuple | collections.deque):
+        for item in value:
+            yield from _expected_literals(item)
+    elif class_path(type(value)) in _STATE_CLASSES:
+        yield from _expected_literals(type(value))
+        for item in vars(value).values():
+            yield from _expected_literals(item)
+
+
+def agrees_with_pickle(value: Any, serialized: str) -> bool:
+    """Whether every string, number and array of ``value`` is written in the pickle ``serialized`` (base64).
+
+    A description edited after saving (bounds, layer sizes, class names) holds values its pickle does not.
+
+    :param value: the value rebuilt from the description
+    :param serialized: SB3's base64 pickle string of the entry
+    """
+    found = _pickle_literals(serialized)
+    return all(expected & found for expected in _expected_literals(value))
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# what each attribute of a zip's ``data`` may hold, checked on the values loading would set
+
+
+class FieldMismatch(Exception):
+    """A value that is not what ``save`` writes; :func:`check_fields` makes it a ModelFileError naming the file."""
+
+    def __init__(self, name: str, expected: str, found: str):
+        super().__init__(name, expected, found)
+        self.name, self.expected, self.found = name, expected, found
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else f"{text[:77]}..."
+
+
+class Expect:
+    """What one value of a model file must hold.
+
+    :param what: the expectation in words, quoted in the error
+    :param test: whether a value is of the expected kind
+    :param inner: checks the parts of a value that passed ``test`` (``inner(value, name)`` raises FieldMismatch)
+    """
+
+    def __init__(self, what: str, test: Callable[[Any], bool], inner: Callable[[Any, str], None] | None = None):
+        self.what, self.test, self.inner = what, test, inner
+
+    def __call__(self, value: Any, name: str) -> None:
+        if not self.test(value):
+            raise FieldMismatch(name, self.what, _shown(value))
+        if self.inner is not None:
+            self.inner(value, name)
+
+    def __or__(self, other: Expect) -> Expect:
+        """Either expectation: the first whose ``test`` a value passes checks its parts."""
+        return Expect(f"{self.what} or {other.what}", lambda v: self.test(v) or other.test(v),
+                      lambda v, name: (self if self.test(v) else other)(v, name))
+
+
+def _finite(value: Any) -> bool:
+    return type(value) is int or (type(value) is float and math.isfinite(value))
+
+
+def number(low: float = -math.inf, high: float = math.inf, integer: bool = False) -> Expect:
+    """A finite number (an int when ``integer``; never a bool) in ``[low, high]``.
+
+    :param low: the smallest value accepted
+    :param high: the largest value accepted
+    :param integer: accept ints only
+    """
+    words = "an integer" if integer else "a finite number"
+    if math.isfinite(low):
+        words += f" in [{low}, {high}]" if math.isfinite(high) else f" >= {low}"
+    return Expect(words, lambda v: (type(v) is int if integer else _finite(v)) and low <= v <= high)
+
+
+def one_of(*choices: Any) -> Expect:
+    """One of ``choices`` (of the same type: True is not 1)."""
+    return Expect(f"one of {list(choices)}", lambda v: any(type(v) is type(c) and v == c for c in choices))
+
+
+def class_among(classes: Iterable[type], what: str) -> Expect:
+    """One of ``classes`` (a class, not an instance); ``what`` names them in the error."""
+    allowed = tuple(classes)
+    return Expect(what, lambda v: isinstance(v, type) and any(v is c for c in allowed))
+
+
+def subclass_of(base: type, what: str) -> Expect:
+    """A subclass of ``base``; ``what`` names it in the error."""
+    return Expect(what, lambda v: isinstance(v, type) and issubclass(v, base))
+
+
+def _is_plain(value: Any, arrays: bool, classes: tuple[type, ...]) -> bool:
+    if value is None or type(value) in (bool, str, th.device) or _finite(value) or any(value is c for c in classes):
+        return True
+    if arrays and isinstance(value, np.ndarray | np.generic):
+        return value.dtype.kind in _ARRAY_KINDS
+    if type(value) in (list, tuple, collections.deque):
+        return all(_is_plain(v, arrays, classes) for v in value)
+    return type(value) is dict and all(type(k) is str and _is_plain(v, arrays, classes) for k, v in value.items())
+
+
+def plain(arrays: bool = False, classes: Iterable[type] = ()) -> Expect:
+    """Plain values: finite numbers, strings, bools, None, devices, and lists, tuples and dicts of them.
+
+    :param arrays: accept numeric numpy arrays and scalars among them too
+    :param classes: accept these classes among them too (e.g. activations)
+    """
+    allowed = tuple(classes)
+    words = "plain values (finite numbers, strings, bools, None" + (", numeric arrays" if arrays else "")
+    words += (", classes among the allowed ones" if allowed else "") + ", and lists and dicts of them)"
+    return Expect(words, lambda v: _is_plain(v, arrays, allowed))
+
+
+def sequence_of(item: Expect, length: int | None = None) -> Expect:
+    """A list (or tuple) of ``length`` items (any number when None), each checked by ``item``."""
+
+    def inner(value: Any, name: str) -> None:
+        for index, part in enumerate(value):
+            item(part, f"{name}[{index}]")
+
+    words = f"a list of {length if length is not None else 'any number of'} items ({item.what})"
+    return Expect(words, lambda v: type(v) in (list, tuple) and (length is None or len(v) == length), inner)
+
+
+def mapping(fields: Mapping[str, Expect] | None = None, values: Expect | None = None) -> Expect:
+    """A dict with string keys: only the keys of ``fields`` (each checked by its own), or any key checked by ``values``."""
+
+    def inner(value: dict[str, Any], name: str) -> None:
+        for key, part in value.items():
+            expect = fields.get(key) if fields is not None else values
+            if expect is None:
+                raise FieldMismatch(f"{name}.{key}", f"one of the keys {sorted(fields or {})}",
+                                    "a key that is not among them")
+            expect(part, f"{name}.{key}")
+
+    return Expect("a dict with string keys", lambda v: type(v) is dict and all(type(k) is str for k in v), inner)
+
+
+def keywords_of(function: Callable[..., Any], values: Expect, exclude: Iterable[str] = ()) -> Expect:
+    """A dict of keyword arguments of ``function`` (a class: its constructor), each checked by ``values``.
+
+    :param function: whose parameters name the keys accepted (any key when it takes ``**kwargs``)
+    :param values: what each value must hold
+    :param exclude: parameters that the dict may not hold (given otherwise)
+    """
+    parameters = inspect.signature(function).parameters.values()
+    if any(p.kind is p.VAR_KEYWORD for p in parameters):
+        return mapping(values=values)
+    names = [p.name for p in parameters if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD) and p.name not in exclude]
+    return mapping(dict.fromkeys(names, values))
+
+
+def _is_box(value: Any, bounded: bool) -> bool:
+    if type(value) is not spaces.Box:
+        return False
+    low, high = value.low, value.high
+    if np.isnan(low).any() or np.isnan(high).any() or (low > high).any():
+        return False
+    return not bounded or bool(np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all())
+
+
+def _is_schedule(value: Any) -> bool:
+    path = class_path(type(value))
+    if path not in _STATE_CLASSES or _import_named(path) is not type(value):
+        return False
+    return all(_finite(v) or _is_schedule(v) for v in vars(value).values())
+
+
+#: None; a bool; a string; a numeric numpy array
+NONE = Expect("None", lambda v: v is None)
+FLAG = Expect("a bool", lambda v: type(v) is bool)
+TEXT = Expect("a string", lambda v: type(v) is str)
+ARRAY = Expect("a numeric array", lambda v: isinstance(v, np.ndarray) and v.dtype.kind in _ARRAY_KINDS)
+#: a Box space (observations: bounds may be infinite); a Box of finite bounds with low < high (actions)
+BOX = Expect("a Box space (bounds not NaN, low <= high)", lambda v: _is_box(v, bounded=False))
+BOUNDED_BOX = Expect("a Box space of finite bounds, low < high", lambda v: _is_box(v, bounded=True))
+#: a learning-rate schedule among the allowlisted ones, of finite numbers
+SCHEDULE = Expect(f"a learning-rate schedule among {sorted(_STATE_CLASSES)} of finite numbers", _is_schedule)
+#: SB3's ``train_freq`` once converted
+TRAIN_FREQ = Expect("a TrainFreq of at least 1", lambda v: isinstance(v, TrainFreq) and type(v.frequency) is int
+                    and v.frequency >= 1 and isinstance(v.unit, TrainFrequencyUnit))
+
+
+def check_fields(values: Mapping[str, Any], fields: Mapping[str, Expect], source: str, owner: str,
+                 required: Iterable[str] = (), skip: Iterable[str] = ()) -> None:
+    """Refuse an attribute of ``data`` that ``owner`` never writes, or one not of its expected type and range.
+
+    :param values: the attributes loading would set (pickled entries rebuilt), by name
+    :param fields: what each attribute ``owner`` writes may hold
+    :param source: names the file in errors
+    :param owner: names the writer in errors (e.g. ``TD3BC.save``)
+    :param required: attributes the file must have
+    :param skip: attributes the caller replaces (their file values are not used)
+    :raises ModelFileError: naming the file, the field, what was expected and what was found
+    """
+    skipped = set(skip)
+    try:
+        for key in required:
+            if key not in values:
+                raise FieldMismatch(key, f"the attribute {owner} writes", "none")
+        for key, value in values.items():
+            if key not in fields:
+                raise FieldMismatch(key, f"only the attributes {owner} writes", "an attribute it never writes")
+            if key not in skipped:
+                fields[key](value, key)
+    except FieldMismatch as mismatch:
+        raise ModelFileError(f"{source}: entry 'data': field '{mismatch.name}': expected {mismatch.expected}, "
+                             f"found {mismatch.found}") from None
+    except RecursionError:
+        raise ModelFileError(f"{source}: entry 'data': expected fields {owner} writes, found values nested too "
+                             "deeply to check") from None
+
+
+# ---------------------------------------------------------------------------------------------------------------------
 # the zip: writing the description, checking and rebuilding at load
 
 
 def _sha256(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _field_digest(item: Any, described: Any) -> str:
+    """The sha256 of a field of ``data`` as JSON, and of its description when it is a pickle."""
+    value = described.get("value") if isinstance(described, dict) else None
+    return _sha256(json.dumps([item, value], sort_keys=True, separators=(",", ":")))
 
 
 def pickled_entries(data: Mapping[str, Any]) -> dict[str, Any]:
@@ -356,6 +635,9 @@ def pickled_entries(data: Mapping[str, Any]) -> dict[str, Any]:
 def add_safe_description(content: bytes, values: Mapping[str, Any],
                          aliases: Mapping[str, type]) -> tuple[bytes, dict[str, str]]:
     """``content`` (a zip written by SB3's ``save``) with :data:`SAFE_DATA_ENTRY` added.
+
+    The description holds each pickled entry's value and the sha256 of its pickle, and the sha256 of every field
+    of ``data`` (with its description), so that a field edited after saving is found.
 
     :param content: the zip's bytes
     :param values: the live values of the saved attributes (the algorithm's ``__dict__``)
@@ -370,7 +652,8 @@ def add_safe_description(content: bytes, values: Mapping[str, Any],
             entries[key] = {"sha256": _sha256(serialized), "value": encode(values[key], aliases)}
         except (NotDescribable, KeyError) as why:
             undescribed[key] = str(why)
-    description = {"format": SAFE_DATA_FORMAT, "version": SAFE_DATA_VERSION, "entries": entries}
+    fields = {key: _field_digest(item, entries.get(key)) for key, item in data.items()}
+    description = {"format": SAFE_DATA_FORMAT, "version": SAFE_DATA_VERSION, "entries": entries, "fields": fields}
     buffer = io.BytesIO(content)
     with zipfile.ZipFile(buffer, mode="a") as archive:
         archive.writestr(SAFE_DATA_ENTRY, json.dumps(description, indent=1))
@@ -402,79 +685,152 @@ def _read_json_entry(archive: zipfile.ZipFile, entry: str, source: str) -> Any:
                              f"({type(error).__name__}: {error})") from None
 
 
-def _read_description(archive: zipfile.ZipFile, source: str) -> dict[str, Any] | None:
+def _read_description(archive: zipfile.ZipFile, source: str) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """The description's entries and field digests (None for a version-1 description); both None without one."""
     if SAFE_DATA_ENTRY not in archive.namelist():
-        return None
+        return None, None
     description = _read_json_entry(archive, SAFE_DATA_ENTRY, source)
     if not isinstance(description, dict) or description.get("format") != SAFE_DATA_FORMAT:
         raise ModelFileError(f"{source}: entry '{SAFE_DATA_ENTRY}': expected a dict with format '{SAFE_DATA_FORMAT}', "
                              f"found {str(description)[:80]!r}")
-    if description.get("version") != SAFE_DATA_VERSION or not isinstance(description.get("entries"), dict):
-        raise ModelFileError(f"{source}: entry '{SAFE_DATA_ENTRY}': expected version {SAFE_DATA_VERSION} with a dict of "
-                             f"'entries', found version {description.get('version')!r}")
-    return description["entries"]
+    version = description.get("version")
+    if type(version) is not int or version not in _READ_VERSIONS or not isinstance(description.get("entries"), dict):
+        raise ModelFileError(f"{source}: entry '{SAFE_DATA_ENTRY}': expected version {_READ_VERSIONS} with a dict of "
+                             f"'entries', found version {version!r}")
+    fields = description.get("fields")
+    if version >= 2 and not (isinstance(fields, dict) and all(isinstance(d, str) for d in fields.values())):
+        raise ModelFileError(f"{source}: entry '{SAFE_DATA_ENTRY}': key 'fields': expected a dict of sha256 strings, "
+                             f"found {str(fields)[:80]!r}")
+    return description["entries"], fields if version >= 2 else None
 
 
-def safe_custom_objects(content: bytes, source: str, aliases: Mapping[str, type],
-                        custom_objects: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """SB3 ``custom_objects`` that replace every pickled entry of the zip, rebuilt from its safe description.
-
-    Given to SB3's ``load`` with the same bytes, they leave SB3 nothing to unpickle (its ``json_to_data`` uses a
-    custom object instead of the pickle of the same key).
-
-    :param content: the zip's bytes
-    :param source: names the file in errors
-    :param aliases: the algorithm's ``policy_aliases``
-    :param custom_objects: the caller's own replacements (they win, and need no description)
-    :raises UnsafeFileError: a pickled entry without a description, or not the one described (edited)
-    :raises ModelFileError: not a model zip, or a malformed description
-    """
+def _read_model_data(content: bytes, source: str) -> tuple[dict[str, Any], dict | None, dict | None]:
+    """The zip's ``data`` (JSON, nothing unpickled), its description's entries and its field digests."""
     try:
         with zipfile.ZipFile(io.BytesIO(content)) as archive:
             if "data" not in archive.namelist():
                 raise ModelFileError(f"{source}: expected an SB3 model zip with a 'data' entry, found none")
             data = _read_json_entry(archive, "data", source)
-            entries = _read_description(archive, source)
+            entries, digests = _read_description(archive, source)
     except zipfile.BadZipFile as error:
         raise ModelFileError(f"{source}: expected an SB3 model zip, found a file that is not a zip ({error})") from None
     if not isinstance(data, dict):
         raise ModelFileError(f"{source}: entry 'data': expected a JSON object, found {type(data).__name__}")
-    result = dict(custom_objects or {})
-    for key, serialized in pickled_entries(data).items():
-        if key in result:
+    return data, entries, digests
+
+
+def _rebuilt_entry(key: str, serialized: Any, entries: dict[str, Any] | None, aliases: Mapping[str, type],
+                   source: str) -> Any:
+    """The value of the pickled entry ``key``, rebuilt from its description once that agrees with the pickle."""
+    if entries is None:
+        raise UnsafeFileError(f"{source}: entry '{key}' of 'data' is a pickle, which runs code when loaded, and the "
+                              f"file has no {SAFE_DATA_ENTRY} (it was not written by sb3-bisim's TD3BC.save: a plain "
+                              f"SB3 or rl_zoo3 zip, or an edited one); {OPT_IN}")
+    described = entries.get(key)
+    if not isinstance(described, dict) or "value" not in described:
+        raise UnsafeFileError(f"{source}: entry '{key}' of 'data' is a pickle, which runs code when loaded, and "
+                              f"{SAFE_DATA_ENTRY} does not describe it (TD3BC.save could not, or it was added "
+                              f"later); {OPT_IN}")
+    if not isinstance(serialized, str) or described.get("sha256") != _sha256(serialized):
+        raise UnsafeFileError(f"{source}: entry '{key}' of 'data': expected the pickle TD3BC.save wrote (sha256 "
+                              f"{described.get('sha256')!r}), found another one: the file was edited after saving "
+                              f"and that pickle may run code; {OPT_IN}")
+    try:
+        value = decode(described["value"], aliases, source, key)
+        agrees = agrees_with_pickle(value, serialized)
+    except RecursionError:
+        raise ModelFileError(f"{source}: {SAFE_DATA_ENTRY}: entry '{key}': expected a description, found one nested "
+                             "too deeply to read") from None
+    if not agrees:
+        raise ModelFileError(f"{source}: {SAFE_DATA_ENTRY}: entry '{key}': expected the value of the pickle it "
+                             "describes, found values that pickle does not hold: the description was edited after "
+                             "saving")
+    return value
+
+
+def _check_digests(data: Mapping[str, Any], entries: Mapping[str, Any], digests: Mapping[str, str], source: str,
+                   owner: str, skip: Iterable[str]) -> None:
+    """Refuse a field of ``data`` added, removed or changed since ``owner`` wrote its digest."""
+    skipped = set(skip)
+    for key in [*data, *(k for k in digests if k not in data)]:
+        if key in skipped:
             continue
-        if entries is None:
-            raise UnsafeFileError(f"{source}: entry '{key}' of 'data' is a pickle, which runs code when loaded, and the "
-                                  f"file has no {SAFE_DATA_ENTRY} (it was not written by sb3-bisim's TD3BC.save: a plain "
-                                  f"SB3 or rl_zoo3 zip, or an edited one); {OPT_IN}")
-        described = entries.get(key)
-        if not isinstance(described, dict) or "value" not in described:
-            raise UnsafeFileError(f"{source}: entry '{key}' of 'data' is a pickle, which runs code when loaded, and "
-                                  f"{SAFE_DATA_ENTRY} does not describe it (TD3BC.save could not, or it was added "
-                                  f"later); {OPT_IN}")
-        if not isinstance(serialized, str) or described.get("sha256") != _sha256(serialized):
-            raise UnsafeFileError(f"{source}: entry '{key}' of 'data': expected the pickle TD3BC.save wrote (sha256 "
-                                  f"{described.get('sha256')!r}), found another one: the file was edited after saving "
-                                  f"and that pickle may run code; {OPT_IN}")
-        try:
-            result[key] = decode(described["value"], aliases, source, key)
-        except RecursionError:
-            raise ModelFileError(f"{source}: {SAFE_DATA_ENTRY}: entry '{key}': expected a description, found one nested "
-                                 "too deeply to read") from None
+        where = f"{source}: entry 'data': field '{key}'"
+        if key not in digests:
+            raise ModelFileError(f"{where}: expected only the fields {owner} wrote (each has a sha256 in "
+                                 f"{SAFE_DATA_ENTRY}), found one without: it was added after saving")
+        if key not in data:
+            raise ModelFileError(f"{where}: expected the field {owner} wrote, found none: it was removed after saving")
+        if digests[key] != _field_digest(data[key], entries.get(key)):
+            raise ModelFileError(f"{where}: expected the value {owner} wrote (its sha256 is in {SAFE_DATA_ENTRY}), "
+                                 "found another one: the file was edited after saving")
+
+
+def safe_custom_objects(content: bytes, source: str, aliases: Mapping[str, type],
+                        custom_objects: Mapping[str, Any] | None = None,
+                        fields: Callable[[Mapping[str, Any]], Mapping[str, Expect]] | None = None,
+                        owner: str = "TD3BC.save", required: Iterable[str] = ()) -> dict[str, Any]:
+    """SB3 ``custom_objects`` that replace every pickled entry of the zip, rebuilt from its safe description.
+
+    Given to SB3's ``load`` with the same bytes, they leave SB3 nothing to unpickle (its ``json_to_data`` uses a
+    custom object instead of the pickle of the same key). Every rebuilt value must agree with its pickle; with
+    ``fields``, every attribute must be one ``owner`` writes, of its expected type, and (from version 2 of the
+    description) unchanged since it was written.
+
+    :param content: the zip's bytes
+    :param source: names the file in errors
+    :param aliases: the algorithm's ``policy_aliases``
+    :param custom_objects: the caller's own replacements (they win, and need no description)
+    :param fields: what each attribute may hold, given the file's attributes (see :func:`check_fields`)
+    :param owner: names the writer in errors
+    :param required: attributes the file must have
+    :raises UnsafeFileError: a pickled entry without a description, or not the one described (edited)
+    :raises ModelFileError: not a model zip, a malformed or edited description, a field not of its expected type
+    """
+    data, entries, digests = _read_model_data(content, source)
+    caller = dict(custom_objects or {})
+    result = dict(caller)
+    for key, serialized in pickled_entries(data).items():
+        if key not in result:
+            result[key] = _rebuilt_entry(key, serialized, entries, aliases, source)
+    if fields is not None:
+        values = {key: result.get(key, item) for key, item in data.items()}
+        check_fields(values, fields(values), source, owner, required, skip=caller)
+    if digests is not None:
+        _check_digests(data, entries or {}, digests, source, owner, skip=caller)
     return result
 
 
 __all__ = [
+    "ARRAY",
+    "BOUNDED_BOX",
+    "BOX",
+    "FLAG",
+    "NONE",
     "OPT_IN",
     "SAFE_DATA_ENTRY",
+    "SCHEDULE",
+    "TEXT",
+    "TRAIN_FREQ",
+    "Expect",
     "NotDescribable",
     "activation_classes",
     "add_safe_description",
+    "agrees_with_pickle",
+    "check_fields",
+    "class_among",
     "class_path",
     "decode",
     "encode",
+    "keywords_of",
+    "mapping",
+    "number",
+    "one_of",
     "pickled_entries",
+    "plain",
     "read_model_zip",
     "resolve_class",
     "safe_custom_objects",
+    "sequence_of",
+    "subclass_of",
 ]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -14,7 +14,8 @@ from sb3_bisim.bisim.pixel_pretrain import pretrain_pixel_encoder
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.pixel_buffers import PixelReplayBuffer
 from sb3_bisim.pixel_extractors import PixelBisimEncoder, random_shift
-from sb3_bisim.td3bc.td3bc import TD3BC
+from sb3_bisim.safe_load import Expect, number, one_of, sequence_of
+from sb3_bisim.td3bc.td3bc import TD3BC, encoder_fields
 
 #: values of ``augmentation``
 AUGMENTATIONS = (None, "random_shift")
@@ -281,3 +282,16 @@ class DrQBC(TD3BC):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_feature_cache"]
+
+    @classmethod
+    def _saved_fields(cls, values: Mapping[str, Any]) -> dict[str, Expect]:
+        """TD3BC's saved attributes, DrQ+BC's settings, and the image encoder's pretraining settings.
+
+        :param values: the file's attributes
+        """
+        count, positive, non_negative = number(0, integer=True), number(1, integer=True), number(0.0)
+        return {**super()._saved_fields(values), **encoder_fields(pretrain_pixel_encoder, PixelBisimEncoder, values),
+                "augmentation": one_of(*AUGMENTATIONS), "augmentation_pad": count,
+                "std_schedule": sequence_of(non_negative, length=3), "std_clip": non_negative, "n_step": positive,
+                "trunk_dim": positive, "frozen_features": one_of(*FROZEN_FEATURES), "feature_cache_copies": positive,
+                "normalize_features": one_of(False)}

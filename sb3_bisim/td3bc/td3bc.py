@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import collections
+import inspect
 import io
 import os
 import pathlib
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -18,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule, TrainFreq
 from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv
@@ -32,7 +35,29 @@ from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.loading import as_dataset
 from sb3_bisim.errors import TrainingDivergedError
 from sb3_bisim.extractors import BisimEncoder, NormalizedFlattenExtractor
-from sb3_bisim.safe_load import add_safe_description, read_model_zip, safe_custom_objects
+from sb3_bisim.safe_load import (
+    ARRAY,
+    BOUNDED_BOX,
+    BOX,
+    FLAG,
+    NONE,
+    SCHEDULE,
+    TEXT,
+    TRAIN_FREQ,
+    Expect,
+    activation_classes,
+    add_safe_description,
+    class_among,
+    keywords_of,
+    mapping,
+    number,
+    one_of,
+    plain,
+    read_model_zip,
+    safe_custom_objects,
+    sequence_of,
+    subclass_of,
+)
 from sb3_bisim.utils import write_file_atomically
 
 #: ``pretrain`` settings that ``save`` leaves out (objects of this process: callbacks hold locks and the model)
@@ -622,9 +647,10 @@ class TD3BC(TD3):
         """SB3's ``save``, plus a JSON description of the entries SB3 pickles, so that :meth:`load` runs no pickle.
 
         The zip is SB3's (SB3 and rl_zoo3 read it as usual) with one more entry, ``sb3_bisim_safe_data.json``
-        (see :mod:`sb3_bisim.safe_load`). A path is written atomically (a temporary file renamed into place) and,
-        as SB3 does, gets the ``.zip`` suffix when it has none. The pretraining settings are saved without their
-        callbacks and logger (not picklable, and tied to this process).
+        (see :mod:`sb3_bisim.safe_load`): the description of each pickled entry, and the sha256 of every attribute
+        saved, with which :meth:`load` finds an attribute edited after saving. A path is written atomically (a
+        temporary file renamed into place) and, as SB3 does, gets the ``.zip`` suffix when it has none. The
+        pretraining settings are saved without their callbacks and logger (not picklable, and tied to this process).
 
         :param path: file or file-like object to save to
         :param exclude: names of parameters that should be excluded in addition to the default ones
@@ -669,7 +695,10 @@ class TD3BC(TD3):
         unpickling runs whatever code the file says. Here they are rebuilt from the JSON description that
         :meth:`save` writes beside them, naming only allowlisted classes; SB3's pickles are never loaded. A zip
         without that description (plain SB3, rl_zoo3's own algorithms), with a pickled entry it does not describe,
-        or edited after saving, is refused with ``UnsafeFileError`` unless ``allow_pickle=True``.
+        or edited after saving, is refused with ``UnsafeFileError`` unless ``allow_pickle=True``. Every attribute of
+        the file must be one :meth:`save` writes, of its type and range, and agree with what save wrote; the file's
+        settings that start work at ``learn`` (``compile``, ``tensorboard_log``, the ``log_dir`` and
+        ``checkpoint_path`` of ``pretrain``) are left off unless given to ``load``.
 
         :param path: the zip (or a file-like object); ``.zip`` may be left out
         :param env: the env to evaluate with (only its spaces are checked; ``learn`` never steps it)
@@ -678,22 +707,36 @@ class TD3BC(TD3):
         :param print_system_info: print the system info of the saved model and of this one
         :param force_reset: force a reset of the env before training (SB3)
         :param allow_pickle: load as SB3 does, unpickling the file's pickles: only for files you trust
-        :param kwargs: attributes to set on the loaded model (e.g. ``dataset=...``)
+        :param kwargs: attributes to set on the loaded model (e.g. ``dataset=...``, ``compile=...``)
         :raises UnsafeFileError: the file would run code when loaded, and ``allow_pickle`` is False
-        :raises ModelFileError: the file is not an SB3 model zip
+        :raises ModelFileError: the file is not an SB3 model zip, or an attribute of it is not one :meth:`save`
+            writes, of its type and range, or was edited after saving
         """
         if allow_pickle:
             return super().load(path, env=env, device=device, custom_objects=custom_objects,
                                 print_system_info=print_system_info, force_reset=force_reset, **kwargs)
         content, source = read_model_zip(path)
-        # the bytes checked are the bytes loaded: SB3 then finds a replacement for every pickled entry
-        safe = safe_custom_objects(content, source, cls.policy_aliases, custom_objects)
-        return super().load(io.BytesIO(content), env=env, device=device, custom_objects=safe,
-                            print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        # the bytes checked are the bytes loaded: SB3 then finds a replacement for every pickled entry, and every
+        # attribute it sets is one save writes, checked before SB3 builds anything from them
+        safe = safe_custom_objects(content, source, cls.policy_aliases, custom_objects, fields=cls._saved_fields,
+                                   owner=f"{cls.__name__}.save", required=_REQUIRED_FIELDS)
+        model = super().load(io.BytesIO(content), env=env, device=device, custom_objects=safe,
+                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        _leave_file_work_off(model, {*(custom_objects or {}), *kwargs}, source)
+        return model
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset", "_feature_buffer", "_online_params", "_target_params",
                 "_train_logs", "_update_fns"]
+
+    @classmethod
+    def _saved_fields(cls, values: Mapping[str, Any]) -> dict[str, Expect]:
+        """What each attribute :meth:`save` writes may hold, given the file's attributes (checked by :meth:`load`).
+
+        :param values: the file's attributes (the policy and buffer kwargs are checked against the file's classes)
+        """
+        return {**sb3_fields(cls.policy_aliases.values(), values), **td3bc_fields(),
+                **encoder_fields(pretrain_encoder, BisimEncoder, values)}
 
 
 #: the ``train/*`` keys TD3BC logs, by group: the critic's every step, the actor's every ``policy_delay`` steps
@@ -805,3 +848,140 @@ def _heads(critic: Any) -> tuple[Any, Any]:
         return critic.q_networks[0](th.cat([features, actions], dim=1))
 
     return forward, q1_forward
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# what TD3BC.load accepts of a file: the attributes save writes, each of its type and range
+
+#: attributes SB3's ``load`` cannot do without
+_REQUIRED_FIELDS = ("policy_class", "observation_space", "action_space")
+#: ``pretrain`` settings naming paths that pretraining writes: never taken from a loaded file
+_FILE_PATH_PRETRAIN_KEYS = ("log_dir", "checkpoint_path")
+#: the replay buffer's keyword arguments a file may hold (its dataset is never one: it is the model's)
+_BUFFER_KWARGS = dict(handle_timeout_termination=FLAG, device_sampling=NONE | FLAG, n_step=number(1, integer=True),
+                      gamma=number(0.0, 1.0))
+#: ``compile`` as a dict: keyword arguments of ``torch.compile`` (read once: its signature, not a patched one's)
+_COMPILE_SETTINGS = keywords_of(th.compile, plain(), exclude=("model",))
+
+
+def _parameter_default(function: Any, name: str, fallback: Any) -> Any:
+    default = inspect.signature(function).parameters.get(name)
+    return fallback if default is None or default.default is default.empty else default.default
+
+
+def _policy_kwargs_expect(policy_class: Any) -> Expect:
+    """SB3's TD3 policy keyword arguments; the extractor's and optimizer's checked against their classes."""
+    policy_class = policy_class if isinstance(policy_class, type) and issubclass(policy_class, TD3Policy) else TD3Policy
+    widths = sequence_of(number(1, integer=True))
+    activation = class_among(activation_classes().values(), "a torch.nn activation class")
+    values = plain(arrays=True, classes=activation_classes().values())
+    table = dict(net_arch=widths | mapping(dict(pi=widths, qf=widths)), activation_fn=activation,
+                 features_extractor_class=subclass_of(BaseFeaturesExtractor, "a features extractor class"),
+                 features_extractor_kwargs=NONE | mapping(values=values), normalize_images=FLAG,
+                 optimizer_class=subclass_of(th.optim.Optimizer, "a torch optimizer class"),
+                 optimizer_kwargs=NONE | mapping(values=plain()), n_critics=number(1, integer=True),
+                 share_features_extractor=FLAG)
+    table = {k: v for k, v in table.items() if k in inspect.signature(policy_class).parameters}
+
+    def inner(kwargs: dict[str, Any], name: str) -> None:
+        mapping(table)(kwargs, name)
+        extractor = kwargs.get("features_extractor_class") or _parameter_default(
+            policy_class, "features_extractor_class", BaseFeaturesExtractor)
+        optimizer = kwargs.get("optimizer_class") or _parameter_default(policy_class, "optimizer_class", th.optim.Adam)
+        keywords_of(extractor, values, exclude=("self", "observation_space"))(
+            kwargs.get("features_extractor_kwargs") or {}, f"{name}.features_extractor_kwargs")
+        keywords_of(optimizer, plain(), exclude=("self", "params", "lr"))(
+            kwargs.get("optimizer_kwargs") or {}, f"{name}.optimizer_kwargs")
+
+    return Expect("a dict of policy keyword arguments", lambda v: type(v) is dict, inner)
+
+
+def _buffer_kwargs_expect(buffer_class: Any) -> Expect:
+    """The replay buffer's keyword arguments that the file's buffer class takes."""
+    if not (isinstance(buffer_class, type) and issubclass(buffer_class, OfflineReplayBuffer)):
+        return mapping(_BUFFER_KWARGS)
+    accepted = inspect.signature(buffer_class).parameters
+    return mapping({k: v for k, v in _BUFFER_KWARGS.items() if k in accepted})
+
+
+def sb3_fields(policy_classes: Iterable[type], values: Mapping[str, Any]) -> dict[str, Expect]:
+    """What each attribute of SB3's off-policy algorithms that ``TD3BC.save`` writes may hold.
+
+    :param policy_classes: the policy classes a file may name (the algorithm's aliases)
+    :param values: the file's attributes (its policy and buffer classes name the kwargs accepted)
+    """
+    count, positive, unit = number(0, integer=True), number(1, integer=True), number(0.0, 1.0)
+    deque = NONE | Expect("a deque of plain values", lambda v: type(v) is collections.deque and plain(arrays=True).test(v))
+    observations = NONE | ARRAY | mapping(values=ARRAY)
+    empty = Expect("an empty list", lambda v: type(v) is list and not v)
+    return dict(
+        policy_class=class_among(policy_classes, "a policy class of the algorithm's aliases"), verbose=count,
+        policy_kwargs=_policy_kwargs_expect(values.get("policy_class")), num_timesteps=count,
+        _total_timesteps=count, _num_timesteps_at_start=count, seed=NONE | number(0, 2**32 - 1, integer=True),
+        action_noise=NONE, start_time=number(0.0), learning_rate=number(0.0) | SCHEDULE, tensorboard_log=NONE | TEXT,
+        _last_obs=observations, _last_episode_starts=NONE | ARRAY, _last_original_obs=observations,
+        _episode_num=count, use_sde=one_of(False), sde_sample_freq=number(-1, integer=True),
+        _current_progress_remaining=unit, _stats_window_size=positive, ep_info_buffer=deque,
+        ep_success_buffer=deque, _n_updates=count, observation_space=BOX, action_space=BOUNDED_BOX,
+        n_envs=one_of(1), buffer_size=positive, batch_size=positive, learning_starts=count, tau=unit, gamma=unit,
+        gradient_steps=number(-1, integer=True), optimize_memory_usage=one_of(False),
+        replay_buffer_class=subclass_of(OfflineReplayBuffer, "an offline replay buffer class"),
+        replay_buffer_kwargs=_buffer_kwargs_expect(values.get("replay_buffer_class")), n_steps=positive,
+        train_freq=TRAIN_FREQ | positive, use_sde_at_warmup=FLAG, policy_delay=positive,
+        target_noise_clip=number(0.0), target_policy_noise=number(0.0), lr_schedule=SCHEDULE,
+        actor_batch_norm_stats=empty, critic_batch_norm_stats=empty, actor_batch_norm_stats_target=empty,
+        critic_batch_norm_stats_target=empty,
+    )
+
+
+def encoder_fields(pretrain: Callable[..., Any], encoder: type, values: Mapping[str, Any]) -> dict[str, Expect]:
+    """``pretrain``, ``_pretrained`` and ``normalize_features`` in a file: settings of ``pretrain`` and flags for a
+    policy on an ``encoder``, None and False for any other.
+
+    The pretraining settings are keyword arguments of ``pretrain`` but its dataset, callbacks and logger (``save``
+    writes none of them).
+
+    :param pretrain: the pretraining function
+    :param encoder: the features extractor class it pretrains
+    :param values: the file's attributes (its policy kwargs name the features extractor)
+    """
+    policy_kwargs = values.get("policy_kwargs")
+    extractor = policy_kwargs.get("features_extractor_class") if isinstance(policy_kwargs, dict) else None
+    if not (isinstance(extractor, type) and issubclass(extractor, encoder)):
+        why = f"(pretraining needs a {encoder.__name__}, the file's policy has {extractor!r})"
+        false = Expect(f"False {why}", lambda v: v is False)
+        return {"pretrain": Expect(f"None {why}", lambda v: v is None), "_pretrained": false, "normalize_features": false}
+    settings = plain(classes=activation_classes().values())
+    return {"pretrain": NONE | keywords_of(pretrain, settings, exclude=("dataset", *_PROCESS_BOUND_PRETRAIN_KEYS)),
+            "_pretrained": FLAG, "normalize_features": FLAG}
+
+
+def td3bc_fields() -> dict[str, Expect]:
+    """What each attribute that TD3BC adds to SB3's may hold in a file (but its encoder's: see :func:`encoder_fields`)."""
+    return dict(
+        alpha=number(0.0), reward_scaling=one_of(*REWARD_SCALINGS), normalize_observations=FLAG,
+        observation_eps=number(0.0), cache_features=FLAG, compile=FLAG | _COMPILE_SETTINGS,
+    )
+
+
+def _leave_file_work_off(model: TD3BC, asked: set[str], source: str) -> None:
+    """Turn off the loaded file's settings that would start work at ``learn`` (compilation, folders), unless asked.
+
+    :param model: the loaded model
+    :param asked: the attributes the caller gave ``load`` (those are the caller's own)
+    :param source: names the file in the warning
+    """
+    dropped = []
+    if "compile" not in asked and model.compile:
+        dropped.append(f"compile={model.compile!r}")
+    if "tensorboard_log" not in asked and model.tensorboard_log is not None:
+        dropped.append(f"tensorboard_log={model.tensorboard_log!r}")
+    if "pretrain" not in asked and isinstance(model.pretrain, dict):
+        paths = [k for k in _FILE_PATH_PRETRAIN_KEYS if k in model.pretrain]
+        dropped += [f"pretrain[{k!r}]={model.pretrain[k]!r}" for k in paths]
+        model.pretrain = {k: v for k, v in model.pretrain.items() if k not in paths}
+    model.compile = model.compile if "compile" in asked else False
+    model.tensorboard_log = model.tensorboard_log if "tensorboard_log" in asked else None
+    if dropped:
+        warnings.warn(f"{type(model).__name__}.load: {source}: {', '.join(dropped)} left off (a loaded file starts no "
+                      "compilation and writes no folder): give them to load to use them", stacklevel=3)
