@@ -145,7 +145,8 @@ def test_load_policy_refuses_a_file_of_another_format(tmp_path) -> None:
     blob = th.load(path, weights_only=True)
     blob["meta"]["format"] = "something-else"
     th.save(blob, tmp_path / "b.pt")
-    with pytest.raises(PolicyFileError, match=r"b\.pt: meta/format: expected 'sb3-bisim-actor-v1', found 'something-else'"):
+    with pytest.raises(PolicyFileError,
+                       match=r"b\.pt: meta/format: expected 'sb3-bisim-actor-v1' or '[^']+', found 'something-else'"):
         load_policy(tmp_path / "b.pt")
     assert issubclass(PolicyFileError, SB3BisimError) and issubclass(PolicyFileError, ValueError)
 

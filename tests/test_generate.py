@@ -68,7 +68,10 @@ def _arrays(dataset) -> dict[str, np.ndarray]:
 # --------------------------------------------------------------------------- registry
 def test_every_id_resolves() -> None:
     ids = registry.dataset_ids()
-    assert len(ids) == 15
+    assert len(ids) == 15 + 9  # five levels of the mean recipe, the three policy levels of the sampled one
+    assert registry.get_spec("hopper-medium-expert-sampled-v5").policy_files == (
+        "hopper-medium-sampled.pt", "hopper-expert-sampled.pt")
+    assert registry.get_spec("halfcheetah-expert-sampled-v5").policy_files == ("halfcheetah-expert.pt",)  # TD3: noise
     for env in ("halfcheetah", "hopper", "walker2d"):
         for level in registry.LEVELS:
             spec = registry.get_spec(f"{env}-{level}-v5")

@@ -24,18 +24,31 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from sb3_bisim.data.actor_file import PolicyFileError, load_policy, random_actor
+from sb3_bisim.data.actor_file import SAMPLING_ACTOR_FORMAT, MLPPolicy, PolicyFileError, load_policy, random_actor
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.episode_log import load_episode_log, replay_episode_log
 from sb3_bisim.data.paths import minari_root
 from sb3_bisim.data.pixels import make_pixel_dataset
-from sb3_bisim.data.registry import PIXEL_DATASETS, DatasetSpec, cached_path, data_dir, file_sha256, get_spec, policy_dir
+from sb3_bisim.data.registry import (
+    PIXEL_DATASETS,
+    RECIPES,
+    TD3_SAMPLING_STD,
+    DatasetSpec,
+    cached_path,
+    data_dir,
+    file_sha256,
+    get_spec,
+    policy_dir,
+)
 from sb3_bisim.data.writers import save_dataset
 from sb3_bisim.errors import OutputExistsError
 from sb3_bisim.version import __version__
 
 #: number of env copies stepped together during a rollout
 NUM_ENVS = 16
+#: the third word of the seed of the ``sampled`` recipe's action generators (``[seed, part, this]``): a stream of its
+#: own, apart from the env resets'
+_SAMPLING_STREAM = 2
 
 
 # --------------------------------------------------------------------------- rollouts
@@ -53,7 +66,8 @@ def rollout(env_id: str, policy: Callable[[np.ndarray], np.ndarray] | None, size
     :param num_envs: env copies stepped together
     :param progress_bar: show a tqdm progress bar
     :param desc: progress bar label
-    :return: ``observations, actions, rewards, next_observations, terminals, timeouts, qpos, qvel``
+    :return: ``observations, actions, rewards, next_observations, terminals, timeouts, qpos, qvel``, and
+        ``action_log_probs`` when the policy returns ``(actions, log_probs)`` (a :class:`BehaviourSampler`)
     """
     num_envs = max(1, min(num_envs, size))
     venv = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, disable_env_checker=True) for _ in range(num_envs)],
@@ -72,6 +86,9 @@ def rollout(env_id: str, policy: Callable[[np.ndarray], np.ndarray] | None, size
         terminals=np.zeros((n, t_max), bool), timeouts=np.zeros((n, t_max), bool),
         qpos=np.zeros((n, t_max, nq)), qvel=np.zeros((n, t_max, nv)),
     )
+    with_log_probs = bool(getattr(policy, "returns_log_probs", False))
+    if with_log_probs:
+        buf["action_log_probs"] = np.zeros((n, t_max), np.float32)
     t = np.zeros(n, dtype=np.int64)
     finished: list[dict[str, np.ndarray]] = []
     total = 0
@@ -82,6 +99,9 @@ def rollout(env_id: str, policy: Callable[[np.ndarray], np.ndarray] | None, size
             buf["qvel"][arange, t] = [b.data.qvel for b in bases]
             if policy is None:
                 actions = rng.uniform(act_space.low, act_space.high, size=(n, act_dim)).astype(np.float32)
+            elif with_log_probs:
+                actions, log_probs = policy(obs)
+                buf["action_log_probs"][arange, t] = log_probs
             else:
                 actions = np.asarray(policy(obs), dtype=np.float32)
             next_obs, rewards, terminated, truncated, infos = venv.step(actions)
@@ -110,6 +130,38 @@ def rollout(env_id: str, policy: Callable[[np.ndarray], np.ndarray] | None, size
     if not (out["terminals"][-1] or out["timeouts"][-1]):
         out["timeouts"][-1] = True  # the last episode was cut at `size`
     return out
+
+
+class BehaviourSampler:
+    """A behaviour policy's actions as the ``sampled`` recipe (D4RL's) draws them, with their log-probabilities.
+
+    A SAC actor (format v2) is sampled from its own tanh-Gaussian (:meth:`MLPPolicy.sample`); a deterministic TD3
+    actor's action gets Gaussian noise of std ``noise_std``, clipped to the bounds, and the log-probability of the
+    unclipped Gaussian sample (clipping moves mass to the bounds, which a density cannot say).
+
+    :param policy: the behaviour policy
+    :param rng: the generator of the samples
+    :param noise_std: the std of a deterministic actor's noise
+    """
+
+    returns_log_probs = True
+
+    def __init__(self, policy: MLPPolicy, rng: np.random.Generator, noise_std: float = TD3_SAMPLING_STD):
+        if policy.log_std is None and policy.meta.get("algorithm") == "SAC":
+            raise PolicyFileError(f"{policy.meta.get('file', 'a SAC actor')}: the sampled recipe needs the SAC "
+                                  f"actor's log-std head (format {SAMPLING_ACTOR_FORMAT!r}), got "
+                                  f"{policy.meta.get('format')!r}")
+        self.policy, self.rng, self.noise_std = policy, rng, float(noise_std)
+
+    def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(actions, log_probs)`` for a batch of observations."""
+        if self.policy.log_std is not None:
+            return self.policy.sample(obs, self.rng)
+        mean = self.policy(obs)
+        eps = self.rng.standard_normal(mean.shape)
+        actions = np.clip(mean + self.noise_std * eps, self.policy.low, self.policy.high).astype(np.float32)
+        log_probs = (-0.5 * eps ** 2 - np.log(self.noise_std) - 0.5 * np.log(2.0 * np.pi)).sum(axis=1)
+        return actions, log_probs
 
 
 def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -144,15 +196,22 @@ def generate_arrays(spec: DatasetSpec, size: int | None = None, seed: int = 0, p
             files = [folder / f for f in spec.policy_files]
             pols = [load_policy(f, probe) for f in files]
             sizes = [size] if len(pols) == 1 else [size // 2, size - size // 2]
-            parts = [rollout(spec.env_id, p, n, seed + 1_000_003 * i, num_envs, progress_bar,
-                             f"{spec.dataset_id} [{p.meta.get('level', '?')}]") for i, (p, n) in enumerate(zip(pols, sizes,
-                                                                                                            strict=True))]
+            actors = pols if spec.recipe == "mean" else [
+                BehaviourSampler(p, np.random.default_rng([seed, i, _SAMPLING_STREAM])) for i, p in enumerate(pols)]
+            parts = [rollout(spec.env_id, a, n, seed + 1_000_003 * i, num_envs, progress_bar,
+                             f"{spec.dataset_id} [{p.meta.get('level', '?')}]")
+                     for i, (a, p, n) in enumerate(zip(actors, pols, sizes, strict=True))]
             arrays = _concat(parts)
             meta["policy"] = [dict(file=f.name, sha256=file_sha256(f), level=p.meta.get("level"), step=p.meta.get("step"),
                                    eval_normalized_score=p.meta.get("eval_normalized_score"),
                                    eval_mean_return=p.meta.get("eval_mean_return"), algorithm=p.meta.get("algorithm"))
                               for f, p in zip(files, pols, strict=True)]
             meta["algorithm"] = pols[0].meta.get("algorithm", "unknown")
+            if spec.recipe != "mean":
+                meta["recipe"] = spec.recipe
+                meta["recipe_description"] = RECIPES[spec.recipe]
+                if any(p.log_std is None for p in pols):
+                    meta["action_noise_std"] = TD3_SAMPLING_STD
             if len(parts) == 2:
                 meta["parts"] = {"medium": sizes[0], "expert": sizes[1]}
     finally:
@@ -273,7 +332,8 @@ def make_dataset(dataset_id: str, size: int | None = None, seed: int = 0, out: s
         next_observations=arrays["next_observations"], terminals=arrays["terminals"], timeouts=arrays["timeouts"],
         env_id=spec.env_id, ref_min_score=spec.ref_scores[0], ref_max_score=spec.ref_scores[1],
         action_low=-np.ones(act_dim, np.float32), action_high=np.ones(act_dim, np.float32),
-        infos={"qpos": arrays["qpos"], "qvel": arrays["qvel"]}, metadata=meta, source=spec.dataset_id,
+        infos={k: arrays[k] for k in ("qpos", "qvel", "action_log_probs") if k in arrays}, metadata=meta,
+        source=spec.dataset_id,
     )
     try:
         return save_dataset(dataset, target, format=format, overwrite=force)

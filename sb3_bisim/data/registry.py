@@ -1,7 +1,10 @@
 """The generated v5 datasets: ids, env ids, levels, bundled behaviour policies and the cache folder.
 
 Ids follow D4RL's names with the Gymnasium env version: ``{halfcheetah,hopper,walker2d}-{random,medium,
-medium-replay,medium-expert,expert}-v5``. A dataset is made on first use
+medium-replay,medium-expert,expert}-v5``. Two collection recipes (:data:`RECIPES`) make the policy levels (medium,
+expert, medium-expert): ``mean``, the behaviour policy's mean action (these ids, as the package first made them),
+and ``sampled``, D4RL's recipe, actions drawn from the behaviour policy's distribution, under the ids
+``{env}-{level}-sampled-v5``. A dataset is made on first use
 (:func:`sb3_bisim.data.loading.resolve_dataset_id`) into ``$SB3_BISIM_DATA`` (default ``~/.sb3_bisim/datasets``)
 and reused afterwards. This module only names things (ids, specs, cache paths, staleness); it generates nothing.
 """
@@ -19,12 +22,13 @@ from dataclasses import dataclass
 
 import h5py
 
-from sb3_bisim.data.envs import ENVS, REF_SCORES
+from sb3_bisim.data.envs import ENV_TABLE, ENVS, REF_SCORES
 from sb3_bisim.data.paths import METADATA_KEY, PACKAGE_POLICY_DIR, data_dir, policy_dir
 
-__all__ = ["DATASETS", "DEFAULT_SIZE", "ENVS", "LEVELS", "PACKAGE_POLICY_DIR", "PIXEL_DATASETS", "VERSION", "DatasetSpec",
+__all__ = ["DATASETS", "DEFAULT_SIZE", "ENVS", "LEVELS", "PACKAGE_POLICY_DIR", "PIXEL_DATASETS", "POLICY_LEVELS", "RECIPES",
+           "TD3_SAMPLING_STD", "VERSION", "DatasetSpec",
            "PixelSpec", "available", "cached_path", "data_dir", "dataset_ids", "file_sha256", "get_pixel_spec", "get_spec",
-           "looks_like_ours", "policy_dir",
+           "looks_like_ours", "policy_dir", "recorded_recipe",
            "retire_stale", "stale_reason", "unknown_id_error"]
 #: dataset levels, in the order they are listed
 LEVELS: tuple[str, ...] = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -34,6 +38,20 @@ VERSION = "v5"
 DEFAULT_SIZE: dict[str, int | None] = {
     "random": 1_000_000, "medium": 1_000_000, "medium-replay": None, "medium-expert": 2_000_000, "expert": 1_000_000,
 }
+
+
+#: the collection recipes of the policy levels: name -> what the behaviour actions are
+RECIPES: dict[str, str] = {
+    "mean": "the behaviour policy's mean action, deterministic (the package's first recipe)",
+    "sampled": "D4RL's recipe: actions sampled from the behaviour policy's distribution (a SAC actor's own "
+               "tanh-Gaussian; a TD3 actor's action plus Gaussian noise of std 0.1, its exploration noise, clipped to "
+               "the bounds), with their log-probabilities in infos/action_log_probs",
+}
+#: the std of the Gaussian noise added to a TD3 (deterministic) behaviour actor's actions in the ``sampled`` recipe:
+#: the exploration noise the behaviour run trained with (``tools/train_behaviour.py``)
+TD3_SAMPLING_STD = 0.1
+#: the levels made by a behaviour policy, so by a recipe
+POLICY_LEVELS: tuple[str, ...] = ("medium", "medium-expert", "expert")
 
 
 @dataclass(frozen=True)
@@ -46,6 +64,7 @@ class DatasetSpec:
     :param level: one of :data:`LEVELS`
     :param policy_files: bundled files it needs, relative to the policy folder (none for ``random``)
     :param default_size: default number of transitions (None: all the training log holds)
+    :param recipe: how the behaviour actions are collected, a key of :data:`RECIPES`
     """
 
     dataset_id: str
@@ -54,6 +73,7 @@ class DatasetSpec:
     level: str
     policy_files: tuple[str, ...]
     default_size: int | None
+    recipe: str = "mean"
 
     @property
     def ref_scores(self) -> tuple[float, float]:
@@ -61,22 +81,30 @@ class DatasetSpec:
         return REF_SCORES[self.env_name]
 
 
-def _policy_files(env_name: str, level: str) -> tuple[str, ...]:
+def _policy_files(env_name: str, level: str, recipe: str = "mean") -> tuple[str, ...]:
     if level == "random":
         return ()
     if level == "medium-replay":
         return (f"{env_name}-medium-replay.npz",)
+    # the sampled recipe needs a SAC actor's log-std head (actor format v2); TD3 actors are sampled with noise
+    suffix = "-sampled" if recipe == "sampled" and ENV_TABLE[env_name].behaviour_algo == "SAC" else ""
     if level == "medium-expert":
-        return (f"{env_name}-medium.pt", f"{env_name}-expert.pt")
-    return (f"{env_name}-{level}.pt",)
+        return (f"{env_name}-medium{suffix}.pt", f"{env_name}-expert{suffix}.pt")
+    return (f"{env_name}-{level}{suffix}.pt",)
 
 
-#: every generated dataset id and its spec
+def _dataset_id(env_name: str, level: str, recipe: str) -> str:
+    return f"{env_name}-{level}{'-sampled' if recipe == 'sampled' else ''}-{VERSION}"
+
+
+#: every generated dataset id and its spec: the five levels of the ``mean`` recipe, then the policy levels of the
+#: ``sampled`` one
 DATASETS: dict[str, DatasetSpec] = {
-    f"{env}-{level}-{VERSION}": DatasetSpec(f"{env}-{level}-{VERSION}", env, env_id, level, _policy_files(env, level),
-                                            DEFAULT_SIZE[level])
+    _dataset_id(env, level, recipe): DatasetSpec(_dataset_id(env, level, recipe), env, env_id, level,
+                                                 _policy_files(env, level, recipe), DEFAULT_SIZE[level], recipe)
+    for recipe, levels in (("mean", LEVELS), ("sampled", POLICY_LEVELS))
     for env, env_id in ENVS.items()
-    for level in LEVELS
+    for level in levels
 }
 
 #: image sizes of the pixel datasets
@@ -212,8 +240,8 @@ def file_sha256(path: pathlib.Path, n: int = 64) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:n]
 
 
-def _recorded_policy_files(path: pathlib.Path) -> dict[str, str] | None:
-    """``{file name: sha256}`` of the policy files recorded in a generated file's metadata (None if unreadable)."""
+def _recorded_metadata(path: pathlib.Path) -> dict | None:
+    """The ``metadata`` record of a generated file (None if unreadable or not ours)."""
     try:
         with h5py.File(path, "r") as file:
             node = file.get(METADATA_KEY)
@@ -221,18 +249,31 @@ def _recorded_policy_files(path: pathlib.Path) -> dict[str, str] | None:
                 return None
             raw = node[()]
         meta = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
-    policy = (meta.get("metadata") or {}).get("policy")
+    inner = meta.get("metadata") if isinstance(meta, dict) else None
+    return inner if isinstance(inner, dict) else None
+
+
+def _recorded_policy_files(meta: dict) -> dict[str, str]:
+    """``{file name: sha256}`` of the policy files recorded in a generated file's metadata."""
+    policy = meta.get("policy")
     records = policy if isinstance(policy, list) else [policy] if isinstance(policy, dict) else []
     return {r["file"]: r["sha256"] for r in records if isinstance(r, dict) and "file" in r and "sha256" in r}
+
+
+def recorded_recipe(meta: dict) -> str:
+    """The collection recipe a generated file's metadata names (files from before recipes existed: ``mean``)."""
+    recipe = meta.get("recipe", "mean")
+    return recipe if isinstance(recipe, str) else repr(recipe)
 
 
 def stale_reason(dataset_id: str, path: str | os.PathLike, policies: pathlib.Path | None = None) -> str | None:
     """Why a cached dataset no longer matches the bundled policy files, or None when it still does.
 
     A cached file records the SHA-256 of the policy files it was rolled out with; when the package ships a newer
-    policy (a longer-trained expert, say) the cache is out of date. Files of ``random`` datasets, files without our
+    policy (a longer-trained expert, say) the cache is out of date. A file whose recorded recipe is not the id's
+    (a ``mean``-recipe file under a ``-sampled-`` name) is out of date too. Files of ``random`` datasets, files without our
     metadata, and a policy folder lacking the files (nothing to compare with) are never called stale.
 
     :param dataset_id: a generated dataset id
@@ -241,9 +282,12 @@ def stale_reason(dataset_id: str, path: str | os.PathLike, policies: pathlib.Pat
     """
     spec = get_spec(_state_id(dataset_id))
     folder = policy_dir() if policies is None else pathlib.Path(policies)
+    meta = _recorded_metadata(pathlib.Path(path))
+    if meta is not None and spec.policy_files and recorded_recipe(meta) != spec.recipe:
+        return f"made with the {recorded_recipe(meta)!r:.40} recipe, not {spec.recipe!r} as {spec.dataset_id} is"
     if not spec.policy_files or not all((folder / f).is_file() for f in spec.policy_files):
         return None
-    recorded = _recorded_policy_files(pathlib.Path(path))
+    recorded = _recorded_policy_files(meta or {})
     if not recorded:
         return None
     for f in spec.policy_files:
