@@ -75,8 +75,8 @@ from sb3_bisim.data.loading import load_dataset
 from sb3_bisim.data.pixels import default_pixel_output
 from sb3_bisim.data.registry import DATASETS, PIXEL_DATASETS, available, retire_stale
 from sb3_bisim.errors import OutputExistsError
-from sb3_bisim.experiment import TrainConfig, run_train
-from sb3_bisim.utils import write_json_atomically
+from sb3_bisim.experiment import TrainConfig, finished_pretrain, run_pretrain, run_train
+from sb3_bisim.utils import file_lock, write_json_atomically
 from sb3_bisim.variants import ABLATIONS, ALL_VARIANTS, PIXEL_VARIANTS, Variant, canonical_settings, same_settings
 from sb3_bisim.variants import VARIANTS as MAIN_VARIANTS
 
@@ -122,6 +122,9 @@ class Protocol:
     :param smoke: a smoke test: its cells check that the pipeline runs, their scores say nothing about learning
     :param seconds_per_step: ``(pretraining, training)`` seconds per gradient step on one core, measured here, for
         the cost estimate of variants without finished cells (None: estimated from the other variants' cells)
+    :param share_pretraining: the variants of one (dataset, seed) with the same pretraining settings train on one
+        encoder, pretrained once by whichever cell comes first (the others wait for it), as the authors' code
+        pretrains once and trains on it
     """
 
     name: str
@@ -143,6 +146,7 @@ class Protocol:
     pretrain_kwargs: tuple[tuple[str, Any], ...] = ()
     smoke: bool = False
     seconds_per_step: tuple[float, float] | None = None
+    share_pretraining: bool = False
 
     def size_of(self, dataset: str) -> int | None:
         """Transitions generated for ``dataset``."""
@@ -168,6 +172,13 @@ _PIXELS8 = tuple(f"{env}-{level}-pixels64-v5" for env in ("halfcheetah", "walker
 #: took 11 s (drqbc), 13 s and 15 s (pretrained) with ``python benchmarks/pixels_sweep.py --protocol pixels-smoke``
 SMOKE_PRETRAIN_S, SMOKE_TRAIN_S = 0.07, 0.035
 _FOUR = ("hopper-medium-v5", "walker2d-medium-v5", "halfcheetah-medium-replay-v5", "walker2d-medium-expert-v5")
+#: the medium and expert datasets of D4RL's collection recipe (actions sampled from the behaviour policy)
+_SAMPLED6 = tuple(f"{env}-{level}-sampled-v5" for env in _ENVS for level in ("medium", "expert"))
+#: seconds per pretraining / TD3+BC step (evaluations included) at batch 128 on one core here, for the ``authors``
+#: estimate before its first cell finishes: ``python benchmarks/speed_authors.py`` (its pretraining at batch 128 and
+#: TD3BC at batch 128 with cached features, plus an evaluation of 10 episodes every 5000 steps; measured beside the
+#: test suite on the second core, so an upper figure)
+AUTHORS_PRETRAIN_S, AUTHORS_TRAIN_S = 0.0071, 0.0139
 
 PROTOCOLS: dict[str, Protocol] = {
     "full": Protocol("full", _PAPER12, tuple(range(10)), None, 100_000, 1_000_000, 5000, 10, 1000,
@@ -227,6 +238,19 @@ PROTOCOLS: dict[str, Protocol] = {
                         "farthest below TD3BC, trained 4x longer (200k TD3+BC steps; the paper's are 1M), to tell a "
                         "slow start from a lasting gap; 5 evaluation episodes every 10k steps and 10 at the end",
                         checkpoint_every=10_000, final_eval_episodes=10, variants=("simsr_rs_ebs", "td3bc")),
+    "recipe": Protocol("recipe", _SAMPLED6, (0, 1, 2), 200_000, 10_000, 50_000, 10_000, 5, 500,
+                       note="paper12's exact settings on the medium and expert datasets of D4RL's collection recipe "
+                       "(actions sampled from the behaviour policy, the -sampled- ids), to tell the data's effect "
+                       "from the scale's: set pair by pair against paper12's cells on the mean-action data",
+                       checkpoint_every=10_000, final_eval_episodes=10, variants=("td3bc", "simsr_rs_ebs")),
+    "authors": Protocol("authors", _SAMPLED6, (0, 1, 2), None, 100_000, 410_000, 5000, 10, 5000,
+                        note="the authors' pipeline: 1M transitions of D4RL's collection recipe, 100k pretraining steps "
+                        "and ~410k TD3+BC steps (their max_timesteps 5.1e5 minus 1e5), both at batch 128, expectile "
+                        "0.6 with RS, 10 evaluation episodes every 5k steps; the three encoder variants of a dataset "
+                        "and seed train on one pretrained encoder (raw rewards, simsr_rs_ebs, later: --variants)",
+                        checkpoint_every=10_000, variants=("td3bc", "simsr_rs_ebs_paper", "simsr_rs_ebs_norm"),
+                        td3bc_kwargs=(("batch_size", 128),), pretrain_kwargs=(("batch_size", 128),),
+                        seconds_per_step=(AUTHORS_PRETRAIN_S, AUTHORS_TRAIN_S), share_pretraining=True),
     # the pixel half: DrQ+BC cells (sb3_bisim.variants.PIXEL_VARIANTS); seconds_per_step from PIXELS.md's
     # measurements here (one thread, batch 256, 64 px) and from a smoke cell (32 px, batch 32, widths 64)
     "pixels": Protocol("pixels", _PIXELS8, (0, 1, 2), 100_000, 100_000, 550_000, 50_000, 10, 10_000,
@@ -443,17 +467,47 @@ def train_curves(progress: pathlib.Path, max_rows: int = TRAIN_CURVE_ROWS) -> di
     return curves
 
 
+def shared_pretraining_folder(cell: Cell, pretrain: dict[str, Any]) -> pathlib.Path:
+    """The run folder of the encoder that the cells of ``cell``'s dataset and seed with these pretraining settings
+    share (``share_pretraining``): ``<out>/<protocol>/<dataset>/pretrained-<sha of the settings>-seed<k>.run``."""
+    key = hashlib.sha256(json.dumps(pretrain, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return cell.path.parent.parent / f"pretrained-{key}-seed{cell.seed}.run"
+
+
+def _shared_encoder(cell: Cell, config: TrainConfig) -> tuple[pathlib.Path, dict[str, Any], float | None]:
+    """Pretrain the shared encoder of ``cell`` unless a sibling cell did (one at a time: the others wait on its lock);
+    return its file, its diagnostics' curves and its wall time."""
+    folder = shared_pretraining_folder(cell, config.pretrain or {})
+    with file_lock(folder):
+        curves = finished_pretrain(folder)
+        if curves is None:  # a run killed mid-way resumes from its checkpoint
+            run_pretrain(config.pretrain_config(), folder)
+            curves = finished_pretrain(folder) or {}
+    sidecar = json.loads((folder / "diagnostics.json").read_text())
+    return folder / "encoder.pt", curves, sidecar.get("wall_time_s")
+
+
 def _run_sb3_bisim(cell: Cell) -> dict[str, Any]:
     config = train_config(cell)
+    shared = None
+    if cell.protocol.share_pretraining and config.pretrain is not None:
+        shared = _shared_encoder(cell, config)
+        # the same run as pretraining inline (run_train pretrains into a file and trains on it too), once
+        config = dataclasses.replace(config, pretrain=None, encoder=str(shared[0]))
     # a cell interrupted mid-way resumes from its checkpoint, bit-identically (sb3_bisim.experiment)
     result = run_train(config, run_folder(cell))
-    record: dict[str, Any] = {"eval": result.evaluations, "pretrain_settings": config.pretrain, **result.diagnostics,
+    record: dict[str, Any] = {"eval": result.evaluations, "pretrain_settings": train_config(cell).pretrain,
+                              **(shared[1] if shared is not None else result.diagnostics),
                               "td3bc_wall_time_s": result.wall_time_s,
                               # bc_loss, q_mean, lambda, ...: what the final score alone cannot say
                               "train_curves": train_curves(run_folder(cell) / "progress.csv")}
-    if config.pretrain is not None:
+    if shared is not None:
+        # its wall time counts in each cell that shares it: a cell's record stays the cost of running it alone
+        record.update(pretrain_shared=shared[0].parent.name, pretrain_wall_time_s=shared[2])
+        result.pretrain_wall_time_s = shared[2]
+    elif config.pretrain is not None:
         record["pretrain_wall_time_s"] = result.pretrain_wall_time_s
-    if config.pretrain is None or result.pretrain_wall_time_s is not None:
+    if record["pretrain_settings"] is None or result.pretrain_wall_time_s is not None:
         # both stages' seconds, earlier (interrupted) attempts included
         record["cell_wall_time_s"] = (result.pretrain_wall_time_s or 0.0) + result.wall_time_s
     if config.algo != "td3bc":  # the model's real settings (the record's "td3bc" entry describes TD3BC's defaults)
@@ -623,7 +677,9 @@ def dataset_card(dataset_id: str, path: str | os.PathLike) -> dict[str, Any]:
     summary = data.summary()
     return {"dataset": dataset_id, "file": pathlib.Path(path).name, "sha256": dataset_digest(path),
             **{key: summary[key] for key in ("transitions", "episodes", "mean_return", "normalized_score")},
-            "versions": data.metadata.get("versions")}
+            "versions": data.metadata.get("versions"),
+            # the collection recipe of a generated file that names one (the mean recipe's files name none)
+            **({"recipe": data.metadata["recipe"]} if "recipe" in data.metadata else {})}
 
 
 def record_dataset(out_root: str | os.PathLike, protocol: str, dataset_id: str, path: str | os.PathLike) -> str:
@@ -796,9 +852,10 @@ def estimate_cost(cells: Sequence[Cell], out_root: str | os.PathLike) -> tuple[f
         complete = record.get("wall_time_s", 0.0) >= record.get("td3bc_wall_time_s", 0.0)
         if "final_normalized_score" in record and not record.get("resumed_at") and record.get("wall_time_s") and complete:
             records.append(record)
-    measured = {r["variant"] for r in records}
-    priors = [c for c in cells if c.protocol.seconds_per_step is not None and c.variant not in measured]
-    prior_s = sum(_prior_seconds(c) for c in priors)
+    # a protocol's own measured seconds per step stand for its variants until it has finished cells of its own
+    measured = {(r.get("protocol"), r["variant"]) for r in records}
+    priors = [c for c in cells if c.protocol.seconds_per_step is not None and (c.protocol.name, c.variant) not in measured]
+    prior_s = sum(_prior_seconds(c) for c in priors) - _shared_pretraining_seconds(priors)
     basis = f"{len(priors)} cell(s) from the protocol's measured seconds per step" if priors else ""
     if not records:
         if len(priors) == len(cells) and cells:
@@ -806,6 +863,7 @@ def estimate_cost(cells: Sequence[Cell], out_root: str | os.PathLike) -> tuple[f
         return float("nan"), "no finished cells to estimate from"
     cells = [c for c in cells if c not in priors]
     by_variant: dict[str, list[float]] = {}
+    own: dict[tuple[Any, str], list[float]] = {}
     for record in records:
         p = record["settings"]["protocol"]
         steps = p["td3bc_steps"] + (p["pretrain_steps"] if record.get("pretrain_settings") else 0)
@@ -813,11 +871,13 @@ def estimate_cost(cells: Sequence[Cell], out_root: str | os.PathLike) -> tuple[f
         seconds = record["cpu_time_s"] if record.get("cpu_time_s") and not record.get("pretrain_resumed_at") else \
             record["wall_time_s"]
         by_variant.setdefault(record["variant"], []).append(seconds / max(steps, 1))
+        own.setdefault((record.get("protocol"), record["variant"]), []).append(seconds / max(steps, 1))
     overall = float(sum(sum(v) for v in by_variant.values()) / sum(len(v) for v in by_variant.values()))
     total = 0.0
     for cell in cells:
         # a _norm variant costs what its variant costs, an ablation of SimSR what SimSR costs
-        per_step = by_variant.get(cell.variant) or by_variant.get(cell.variant.removesuffix("_norm"))
+        per_step = (own.get((cell.protocol.name, cell.variant)) if cell.protocol.seconds_per_step else None) or \
+            by_variant.get(cell.variant) or by_variant.get(cell.variant.removesuffix("_norm"))
         if per_step is None:
             per_step = by_variant.get("simsr_rs") if cell.variant.startswith("simsr") else None
         rate = sum(per_step) / len(per_step) if per_step else overall
@@ -825,6 +885,18 @@ def estimate_cost(cells: Sequence[Cell], out_root: str | os.PathLike) -> tuple[f
         total += rate * (cell.protocol.td3bc_steps + (cell.protocol.pretrain_steps if pretrains else 0))
     basis = "; ".join(b for b in (f"from {len(records)} finished cells (mean seconds per step of each variant)", basis) if b)
     return (total + prior_s) / 3600.0, basis
+
+
+def _shared_pretraining_seconds(cells: Sequence[Cell]) -> float:
+    """The pretraining seconds that :func:`_prior_seconds` counts more than once for cells that share an encoder."""
+    groups: dict[tuple, list[Cell]] = {}
+    for cell in cells:
+        pretrain = VARIANTS[cell.variant].pretrain
+        if cell.protocol.share_pretraining and pretrain is not None:
+            key = (cell.protocol.name, cell.dataset, cell.seed, json.dumps(pretrain, sort_keys=True))
+            groups.setdefault(key, []).append(cell)
+    return sum((len(group) - 1) * (group[0].protocol.seconds_per_step or (0.0, 0.0))[0] * group[0].protocol.pretrain_steps
+               for group in groups.values())
 
 
 def _prior_seconds(cell: Cell) -> float:

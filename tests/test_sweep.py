@@ -621,3 +621,60 @@ def test_train_curves_keep_the_training_columns_by_step_and_thin_long_runs(tmp_p
     thin = sweep.train_curves(progress, max_rows=4)
     assert thin["steps"] == [1000, 4000, 7000, 10000] and thin["q_mean"] == [10.0, 40.0, 70.0, 100.0]
     assert sweep.train_curves(tmp_path / "missing.csv") == {}
+
+
+def test_the_card_of_a_sampled_dataset_names_its_recipe(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from sb3_bisim.data.generate import make_dataset
+    path = make_dataset("hopper-medium-sampled-v5", size=300, out=tmp_path / "s.hdf5", progress_bar=False)
+    assert sweep.dataset_card("hopper-medium-sampled-v5", path)["recipe"] == "sampled"
+
+
+def test_the_recipe_and_authors_protocols_are_the_issues(tmp_path: pathlib.Path) -> None:
+    recipe, authors = sweep.PROTOCOLS["recipe"], sweep.PROTOCOLS["authors"]
+    sampled = {f"{env}-{level}-sampled-v5" for env in ("halfcheetah", "hopper", "walker2d") for level in ("medium", "expert")}
+    paper12 = sweep.PROTOCOLS["paper12"]
+    assert set(recipe.datasets) == sampled and recipe.variants == ("td3bc", "simsr_rs_ebs")
+    assert {f: getattr(recipe, f) for f in sweep.CELL_FIELDS} == {f: getattr(paper12, f) for f in sweep.CELL_FIELDS}
+    assert recipe.dataset_size == paper12.dataset_size == 200_000
+    assert set(authors.datasets) == sampled and authors.dataset_size is None  # the recipe's 1M transitions
+    assert (authors.pretrain_steps, authors.td3bc_steps, authors.eval_freq, authors.eval_episodes) == (100_000, 410_000,
+                                                                                                         5000, 10)
+    assert dict(authors.td3bc_kwargs) == dict(authors.pretrain_kwargs) == {"batch_size": 128}
+    assert authors.variants == ("td3bc", "simsr_rs_ebs_paper", "simsr_rs_ebs_norm") and authors.share_pretraining
+    cells = sweep.plan(authors, authors.datasets, None, authors.seeds, {d: "x.hdf5" for d in authors.datasets}, tmp_path)
+    assert len(cells) == 54 and {c.seed for c in cells[:18]} == {0}  # seed 0 of all 18 first
+    hours, _ = sweep.estimate_cost(cells, tmp_path)
+    pretrain_s, train_s = authors.seconds_per_step
+    # 54 TD3BC stages, and 18 pretrainings (one per dataset and seed, shared by two encoder variants)
+    assert hours == pytest.approx((54 * train_s * 410_000 + 18 * pretrain_s * 100_000) / 3600)
+
+
+def test_cells_that_share_pretraining_train_on_one_encoder(tmp_path: pathlib.Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SB3_BISIM_DATA", str(tmp_path / "datasets"))
+    shared = dataclasses.replace(TINY, name="tiny-shared", share_pretraining=True)
+    monkeypatch.setitem(sweep.PROTOCOLS, shared.name, shared)
+    calls = []
+    real = sweep.run_pretrain
+    monkeypatch.setattr(sweep, "run_pretrain", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
+    variants = ["simsr_rs_ebs", "simsr_rs_ebs_norm", "td3bc"]
+    outcome = sweep.sweep(shared, variants=variants, seeds=[0], out_root=tmp_path / "results", verbose=0)
+    assert len(outcome["ran"]) == 3 and len(calls) == 1  # one pretraining for the two encoder variants
+    records = {v: json.loads(sweep.result_path(tmp_path / "results", shared.name, "hopper-random-v5", v, 0).read_text())
+               for v in variants}
+    encoder_cells = [records["simsr_rs_ebs"], records["simsr_rs_ebs_norm"]]
+    assert encoder_cells[0]["pretrain_shared"] == encoder_cells[1]["pretrain_shared"] == calls[0].name
+    assert encoder_cells[0]["effective_dim"] == encoder_cells[1]["effective_dim"]
+    assert all(r["pretrain_settings"] == sweep.VARIANTS["simsr_rs_ebs"].pretrain | {
+        "steps": 50, "diagnostics_every": 25} for r in encoder_cells)
+    assert "pretrain_shared" not in records["td3bc"]
+    assert "recipe" not in json.loads((tmp_path / "results" / shared.name / "hopper-random-v5" / "dataset.json").read_text())
+    # the same encoder as pretraining inline: the same score as the tiny sweep's unshared cell
+    inline = dataclasses.replace(TINY, name="tiny-inline")
+    monkeypatch.setitem(sweep.PROTOCOLS, inline.name, inline)
+    sweep.sweep(inline, variants=["simsr_rs_ebs"], seeds=[0], out_root=tmp_path / "results", verbose=0, force=True)
+    alone = json.loads(sweep.result_path(tmp_path / "results", inline.name, "hopper-random-v5", "simsr_rs_ebs", 0)
+                       .read_text())
+    assert "reused_from" not in alone and "pretrain_shared" not in alone  # trained here, pretraining inline
+    assert alone["final_normalized_score"] == encoder_cells[0]["final_normalized_score"]
+    assert alone["effective_dim"] == encoder_cells[0]["effective_dim"]
