@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The long sweeps (paper12, ablations, representations, normalized, controls, horizon) in the background on one machine, resumable
-# across sessions: a session's processes end with it, and a new session may start on a bare machine.
+# The long sweeps in the background on one machine, resumable across sessions: a session's processes end with it, and
+# a new session may start on a bare machine. The first six protocols (paper12, ablations, representations,
+# normalized, controls, horizon) are complete; the queues now run recipe and then authors (the paper's scale).
 #
 #   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; 1.6 min when bare)
 #   bash benchmarks/background.sh start [WORKERS]  # WORKERS (default 2) sweep workers + the commit loop, detached
@@ -12,8 +13,9 @@
 #   bash benchmarks/background.sh status-file [F]  # counts, estimate and the last 12 h's cells into F (markdown;
 #                                                  # default benchmarks/results/sweep_status.md, which commit writes)
 #
-# Each worker runs from its own git worktree of main's HEAD at start (so edits to main mid-session do not change the
-# code a cell runs), at nice 19 with one torch thread, and writes its cells into main's benchmarks/results/sweep. The
+# Each worker runs from its own git worktree of the commit named in benchmarks/results/sweep_ref.txt (tagged
+# sweep-authors where the tag exists; SWEEP_REF overrides it), so that neither edits to main mid-session nor the
+# redesign on main change the code a cell runs, at nice 19 with one torch thread, and writes its cells into main's benchmarks/results/sweep. The
 # workers go through the same queue in different orders; a cell claimed by one is skipped by the other
 # (benchmarks/sweep.py's claim files), so they split the work. Every 30 minutes the commit loop copies the cells one
 # protocol can take from another (--reuse-only), regenerates the reports without plots and commits the finished
@@ -31,32 +33,20 @@ LOGS="$WORK/sweep-logs"
 OUT="$MAIN/benchmarks/results/sweep"
 MUJOCO_VERSION="4.0.1"
 PY="$VENV/bin/python"
-OWN_REPR="curl,driml,homer,inverse,simsr_full,mico_dyn,mico_dyn_mean"
-OWN_NORM="mico_norm,mico_ebs_norm,simsr_rs_ebs_norm"
-OWN_CONTROLS="random_encoder"
-# every protocol the background sweeps run, in the order the status and the commits list them
-PROTOCOLS="paper12 ablations representations normalized controls horizon"
-# representations' walker2d-medium-expert has 200k transitions (paper12's 400k), so its td3bc and simsr_rs_ebs cells
-# are not paper12's and run here; on its other three datasets they are paper12's, copied by the commit loop
-REPR_OWN_BASELINES="td3bc,simsr_rs_ebs walker2d-medium-expert-v5"
-# paper12's main claim (SimSR+RS+EBS at or above TD3BC), whose seeds 1-2 also complete the controls' pairs
-MAIN_PAIR="simsr_rs_ebs,td3bc"
+# the commit the workers run: a file in the repository (a new clone has no local tags)
+SWEEP_REF="${SWEEP_REF:-$(cat "$MAIN/benchmarks/results/sweep_ref.txt")}"
+# every protocol the background sweeps ran or run, in the order the status and the commits list them
+PROTOCOLS="paper12 ablations representations normalized controls horizon recipe authors"
+# the protocols the queues run now: their reports are rebuilt by the commit loop (the others' are final)
+ACTIVE="recipe authors"
 # one sweep per line: protocol, and where only some of its cells are this queue's, the variants, datasets and seeds
 # ("-": the protocol's own)
-# controls comes first on worker 1: it is small (18 cells) and says whether the trained encoders beat a random one;
-# then horizon's seed 0 (4 cells, 4x paper12's TD3+BC steps): whether the expert datasets' gap to TD3BC closes with
-# training; then paper12's main pair, horizon's other seeds and the rest. (The estimate reads QUEUE_2, whose lines
-# do not overlap.)
-# normalized's walker2d-expert cells (added later) follow horizon's seed 0: standardised features there; the
-# ablations' seed 0 (tau, c_r and the paper's reward pipeline: 20 cells, none in before) comes before the rest of
-# paper12, so that every claim has cells while worker 2 goes on with paper12
-QUEUE_1=("controls $OWN_CONTROLS" "horizon - - 0" "normalized simsr_rs_ebs_norm walker2d-expert-v5"
-         "paper12 $MAIN_PAIR" "horizon" "ablations - - 0" "paper12" "ablations"
-         "representations $OWN_REPR"
-         "representations $REPR_OWN_BASELINES" "normalized $OWN_NORM")
-# worker 2 starts with simsr_rs_ebs_norm: standardised features closed SimSR+RS+EBS's gap on walker2d-expert (seed 0)
-QUEUE_2=("normalized simsr_rs_ebs_norm" "representations $REPR_OWN_BASELINES" "representations $OWN_REPR" "paper12"
-         "ablations" "normalized mico_norm,mico_ebs_norm" "controls $OWN_CONTROLS" "horizon")
+# (those six protocols are complete; their queue lines are in the history, 178d660)
+# now: recipe first (36 cells, paper12's sizes on the sampled-recipe data: is the expert gap the data's or the
+# scale's?), then authors seed 0 of all 18 cells (an interim report), then its seeds 1 and 2. Both workers walk the
+# same lines; the claim files split the cells between them
+QUEUE_1=("recipe" "authors - - 0" "authors - - 1,2")
+QUEUE_2=("recipe" "authors - - 0" "authors - - 1,2")
 
 setup() {
   mkdir -p "$LOGS"
@@ -66,14 +56,14 @@ setup() {
   "$PY" -m pip install --quiet -e "$MAIN[plots,report]" "mujoco==$MUJOCO_VERSION"
   bash "$MAIN/benchmarks/setup_d3rlpy.sh" "$D3RLPY"
   for k in 1 2; do
-    if [ ! -d "$WORK/sweep-wt$k" ]; then git -C "$MAIN" worktree add --quiet --detach "$WORK/sweep-wt$k" HEAD; fi
+    if [ ! -d "$WORK/sweep-wt$k" ]; then git -C "$MAIN" worktree add --quiet --detach "$WORK/sweep-wt$k" "$SWEEP_REF"; fi
   done
   "$PY" -c "import mujoco, torch; print('sweep venv: mujoco', mujoco.__version__, 'torch', torch.__version__)"
 }
 
-worker() {  # worker K: its queue, one sweep after another, from its worktree at main's HEAD
+worker() {  # worker K: its queue, one sweep after another, from its worktree at $SWEEP_REF
   local k="$1" wt="$WORK/sweep-wt$1" line protocol variants datasets seeds
-  git -C "$wt" checkout --quiet --detach "$(git -C "$MAIN" rev-parse HEAD)"
+  git -C "$wt" checkout --quiet --detach "$SWEEP_REF"
   local -n queue="QUEUE_$k"
   for line in "${queue[@]}"; do
     read -r protocol variants datasets seeds <<<"$line"
@@ -107,11 +97,6 @@ PY
 
 commit_once() {
   cd "$MAIN"
-  for line in "representations $OWN_REPR" "normalized $OWN_NORM" "controls $OWN_CONTROLS"; do
-    read -r protocol _ <<<"$line"
-    PYTHONPATH="$MAIN" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" --reuse-only --out "$OUT" \
-      >/dev/null 2>&1 || true
-  done
   # The reports must count exactly the cells the commit holds: a cell a worker finishes while the reports are built
   # would otherwise go into the commit uncounted (aaf2001 held 42 ablation cells, its report 41). So list the new and
   # changed files in the sweep folder, build the reports and list them again; commit the listed files only when the
@@ -126,9 +111,7 @@ commit_once() {
     tries=$((tries + 1))
     if [ "$tries" -ge 3 ]; then echo "$(date -u +%FT%TZ) cells kept finishing during the reports; next time"; return 0; fi
   done
-  local paths=(benchmarks/results/paper12 benchmarks/results/ablations benchmarks/results/representations
-               benchmarks/results/normalized benchmarks/results/controls benchmarks/results/horizon
-               benchmarks/results/sweep_status.md)
+  local paths=(benchmarks/results/recipe benchmarks/results/authors benchmarks/results/sweep_status.md)
   local existing=() p cells=()
   for p in "${paths[@]}"; do [ -e "$p" ] && existing+=("$p"); done
   [ -n "$before" ] && mapfile -t cells <<<"$before"
@@ -149,7 +132,7 @@ sweep_changes() {  # the sweep folder's new and changed files that git keeps (no
 
 build_reports() {  # every protocol's report (no plots) and the status file, from the cells on disk
   local protocol
-  for protocol in $PROTOCOLS; do
+  for protocol in $ACTIVE; do
     if [ -d "$OUT/$protocol" ]; then
       PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" benchmarks/report.py --protocol "$protocol" --no-plots \
         >/dev/null 2>&1 || echo "report $protocol failed"
@@ -177,7 +160,7 @@ write_status() {  # FILE: the cells in, the core-hours left and the last 12 hour
     echo
     echo "Cells finished in the last 12 hours (\`python benchmarks/report.py --protocol P --since UTC\`):"
     echo
-    for protocol in $PROTOCOLS; do
+    for protocol in $ACTIVE; do
       PYTHONPATH="$MAIN" nice -n 19 "$PY" "$MAIN/benchmarks/report.py" --protocol "$protocol" --results "$OUT" \
         --since "$(date -u -d '12 hours ago' +%FT%H:%M)" | sed "s/^/- $protocol: /"
     done
