@@ -138,6 +138,9 @@ build_reports() {  # every protocol's report (no plots) and the status file, fro
         >/dev/null 2>&1 || echo "report $protocol failed"
     fi
   done
+  if [ -d "$OUT/recipe" ]; then  # recipe's cells beside paper12's, pair by pair
+    PYTHONPATH="$MAIN" nice -n 19 "$PY" benchmarks/recipe_table.py >/dev/null 2>&1 || echo "recipe table failed"
+  fi
   write_status benchmarks/results/sweep_status.md || echo "status file failed"
 }
 

@@ -522,6 +522,11 @@ CLAIMS: tuple[tuple[str, str, str, str, str], ...] = (
      "ours (feature scale)"),
     ("SimSR+RS+EBS on normalised features at or above TD3BC", "simsr_rs_ebs_norm", "td3bc", "not_below",
      "ours (feature scale)"),
+    # the paper's main claim in the authors' own pipeline (TD3BC on the same min-max rewards; protocol authors)
+    ("SimSR+RS+EBS (the authors' pipeline) at or above TD3BC on raw states", "simsr_rs_ebs_paper", "td3bc",
+     "not_below", "Figure 2 (authors' pipeline)"),
+    ("SimSR+RS+EBS on normalised features at or above the authors' pipeline", "simsr_rs_ebs_norm",
+     "simsr_rs_ebs_paper", "not_below", "ours (feature scale)"),
     # not the paper's: the control of the frozen-encoder pipeline (protocol controls)
     ("SimSR+RS+EBS pretraining improves on its initial (random) encoder", "simsr_rs_ebs", "random_encoder", "greater",
      "ours (control)"),
