@@ -8,6 +8,14 @@ demo and the sweep call them and keep only their own argument parsing. A run fol
 - ``checkpoint.pt`` (pretraining) or ``checkpoint.zip`` (TD3BC) while the run is unfinished;
 - the result: ``encoder.pt`` and ``diagnostics.json``, or ``model.zip`` and ``result.json``.
 
+A folder holding a finished run, or any file of the other kind of run, is refused without ``force``. Finishing is
+one step that a rerun can complete: the run writes a final checkpoint (after the final evaluation), then its result
+files, and removes the checkpoint last; result files beside a checkpoint mean a run killed while finishing, which
+the rerun resumes from that checkpoint and finishes, with the same result. ``force`` removes the other kind's
+files, keeps (resumes) a readable checkpoint of the same settings, and otherwise removes the old result before the
+checkpoints and before the new ``run.json`` is written: a forced rerun that fails leaves no result, never the old
+result beside the new settings.
+
 Rerunning an interrupted run (even one killed with SIGKILL) resumes from its last checkpoint, and on CPU it ends
 with bit-identical parameters to an uninterrupted run with the same seed: a checkpoint holds the weights, the
 optimisers, the step counter, the RNG states of torch, numpy and Python, the logger's running means and the
@@ -39,12 +47,13 @@ from stable_baselines3.common.logger import Logger
 from sb3_bisim.bisim.pixel_pretrain import PixelBisimPretrainer
 from sb3_bisim.bisim.pretrain import BisimPretrainer
 from sb3_bisim.callbacks import BisimResidualCallback, EffectiveDimensionCallback, NormalizedScoreEvalCallback
+from sb3_bisim.checks import check_number, parse_json
 from sb3_bisim.data import OfflineDataset, as_dataset, load_dataset
 from sb3_bisim.data.image_dataset import ImageDataset
 from sb3_bisim.data.pixels import make_pixel_env
 from sb3_bisim.drqbc import DrQBC
 from sb3_bisim.errors import ModelFileError, OutputExistsError, SB3BisimError
-from sb3_bisim.extractors import BisimEncoder
+from sb3_bisim.extractors import BisimEncoder, read_encoder_file
 from sb3_bisim.pixel_extractors import PixelBisimEncoder
 from sb3_bisim.td3bc import TD3BC
 from sb3_bisim.utils import make_logger, write_file_atomically, write_json_atomically
@@ -250,13 +259,46 @@ class TrainResult:
 
 
 # ----------------------------------------------------------------------------- run folders
-@contextlib.contextmanager
-def _run_folder(out: str | os.PathLike, result: str, config: Any, force: bool, checkpoints: Sequence[str]) -> Iterator[
-        tuple[pathlib.Path, bool]]:
-    """Claim the run folder ``out`` for this process; yield ``(folder, resume)``.
+@dataclasses.dataclass(frozen=True)
+class _RunKind:
+    """The files one kind of run writes in its folder.
 
-    ``OutputExistsError`` when it holds ``result`` already (unless ``force``); ``RunFolderError`` when another process
-    runs in it, or when a checkpoint of a run with other settings is there (unless ``force``, which starts over).
+    :param name: ``"pretrain"`` or ``"train"``
+    :param results: the files of the finished run, written after its final checkpoint
+    :param checkpoints: the files a rerun resumes from; the first is the run's own checkpoint, which is also written
+        at the end (the final checkpoint, before the results) and removed last: results beside it mean a run killed
+        while finishing, which a rerun completes from it
+    :param also: other files of the run (the pretraining's diagnostics, the copy of a train run's encoder)
+    :param key: a ``run.json`` key of this kind's settings only
+    """
+
+    name: str
+    results: tuple[str, ...]
+    checkpoints: tuple[str, ...]
+    also: tuple[str, ...]
+    key: str
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        return (*self.results, *self.checkpoints, *self.also)
+
+
+_PRETRAIN = _RunKind("pretrain", ("encoder.pt",), ("checkpoint.pt",), ("diagnostics.json",), "objective")
+# a run killed while pretraining, or between the stages, resumes too
+_TRAIN = _RunKind("train", ("model.zip", "result.json"), ("checkpoint.zip", "pretrain/checkpoint.pt",
+                                                          "pretrain/encoder.pt"), ("encoder.pt",), "td3bc")
+_KINDS = (_PRETRAIN, _TRAIN)
+
+
+@contextlib.contextmanager
+def _run_folder(out: str | os.PathLike, kind: _RunKind, config: Any, force: bool) -> Iterator[tuple[pathlib.Path, bool]]:
+    """Claim the run folder ``out`` for a run of ``kind``; yield ``(folder, resume)``.
+
+    Without ``force``: ``OutputExistsError`` when it holds a finished run of this kind or any file of another kind's
+    run; ``RunFolderError`` when a checkpoint of a run with other settings is there. With ``force``, another kind's
+    files go, and a checkpoint is kept (resumed) only when it is readable and of these settings; otherwise the old
+    result goes first, then the checkpoints, and only then is the new ``run.json`` written, so that a forced rerun
+    that fails leaves no old result beside the new settings. ``RunFolderError`` too when another process runs there.
     """
     folder = pathlib.Path(out)
     if folder.exists() and not folder.is_dir():
@@ -264,21 +306,75 @@ def _run_folder(out: str | os.PathLike, result: str, config: Any, force: bool, c
     folder.mkdir(parents=True, exist_ok=True)
     with _exclusive(folder):
         settings = _settings(config)
-        if (folder / result).exists() and not force:
-            raise OutputExistsError(f"{folder}: already holds {result}; pass --force (force=True) to replace it, or "
-                                    "choose another output folder")
-        if force:
-            for name in checkpoints:
-                (folder / name).unlink(missing_ok=True)
-        resume = any((folder / name).exists() for name in checkpoints)
+        _claim(folder, kind, settings, force)
+        resume = bool(_present(folder, kind.checkpoints))
         if resume:
-            previous = _read_json(folder / "run.json")
-            if previous != settings:
+            if _read_json(folder / "run.json") != settings:
                 raise RunFolderError(f"{folder}: holds a checkpoint of an interrupted run with other settings; rerun "
                                      "that run to resume it, or pass --force (force=True) to start over")
         else:
             write_json_atomically(folder / "run.json", settings)
         yield folder, resume
+
+
+def _present(folder: pathlib.Path, names: Sequence[str]) -> list[str]:
+    return [name for name in names if (folder / name).exists()]
+
+
+def _claim(folder: pathlib.Path, kind: _RunKind, settings: dict[str, Any], force: bool) -> None:
+    """Refuse (without ``force``) or remove (with it) what ``folder`` holds that a run of ``kind`` would replace."""
+    other, foreign = _foreign_files(folder, kind)
+    finished = [] if _present(folder, kind.checkpoints[:1]) else _present(folder, kind.results)
+    if not force:
+        if foreign:
+            raise OutputExistsError(f"{folder}: holds {', '.join(foreign)} of a {other} run; pass --force (force=True) "
+                                    "to replace them, or choose another output folder")
+        if finished:
+            raise OutputExistsError(f"{folder}: already holds {', '.join(finished)} (a finished {kind.name} run); pass "
+                                    "--force (force=True) to replace it, or choose another output folder")
+        return
+    _unlink(folder, foreign)
+    if not _resumable(folder, kind, settings):
+        # the result first: a kill before the checkpoints go leaves the old run's checkpoint beside its run.json
+        _unlink(folder, [*kind.results[::-1], *kind.also, *kind.checkpoints])
+
+
+def _foreign_files(folder: pathlib.Path, kind: _RunKind) -> tuple[str | None, list[str]]:
+    """The kind of the other run whose files are in ``folder`` and those files (``(None, [])`` when none are): all of
+    its files when ``run.json`` is that kind's, else those this kind never writes."""
+    settings = _read_json(folder / "run.json")
+    for other in _KINDS:
+        if other is not kind:
+            theirs = isinstance(settings, dict) and other.key in settings
+            names = _present(folder, [name for name in other.files if theirs or name not in kind.files])
+            if names:
+                return other.name, names
+    return None, []
+
+
+def _resumable(folder: pathlib.Path, kind: _RunKind, settings: dict[str, Any]) -> bool:
+    """Whether ``folder`` holds checkpoints of a run with ``settings``, all readable: ``force`` keeps them (the
+    resumed run ends as a new one would, so throwing them away would only cost time)."""
+    present = _present(folder, kind.checkpoints)
+    return bool(present) and _read_json(folder / "run.json") == settings and all(
+        _readable_checkpoint(folder / name) for name in present)
+
+
+def _readable_checkpoint(path: pathlib.Path) -> bool:
+    """Whether a checkpoint (``.zip``: ``run_train``'s; ``.pt``: a torch file) can be read back."""
+    try:
+        if path.suffix == ".zip":
+            read_resume_state(path)
+        else:
+            th.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # any failure means: not resumable, start over
+        return False
+    return True
+
+
+def _unlink(folder: pathlib.Path, names: Sequence[str]) -> None:
+    for name in names:
+        (folder / name).unlink(missing_ok=True)
 
 
 @contextlib.contextmanager
@@ -425,7 +521,11 @@ class _TrainCheckpoint(_TimedCallback):
     def _on_training_start(self) -> None:
         self._start = time.perf_counter()
         if self.resume_state is not None:
-            set_rng_state(self.resume_state["rng"])
+            try:
+                set_rng_state(self.resume_state["rng"])
+            except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as error:
+                raise ModelFileError(f"{self.path}: member {RESUME_MEMBER}: field 'rng': not the RNG states a "
+                                     f"checkpoint holds ({type(error).__name__}); pass --force to start over") from None
             self.model.set_sampler_state(self.resume_state.get("sampler"))  # the device-sampling generator's
             self.logger.name_to_value.update(self.resume_state["logger"]["values"])
             self.logger.name_to_count.update(self.resume_state["logger"]["counts"])
@@ -436,13 +536,21 @@ class _TrainCheckpoint(_TimedCallback):
             self.save(done)
         return True
 
-    def save(self, done: int) -> None:
+    def save(self, done: int, evaluated: bool = False) -> None:
+        """Write the checkpoint of ``done`` gradient steps.
+
+        :param done: the steps done (the model's counter is set to it while saving, then put back)
+        :param evaluated: the final checkpoint, after the final evaluation (kept in the histories): a rerun from it
+            only writes the result's files
+        """
+        self.model.check_finite()  # never a checkpoint of diverged weights: the last good one stays
         state = {"format": _RESUME_FORMAT, "version": 1, "num_timesteps": done, "rng": rng_state(),
                  "sampler": self.model.sampler_state(),
                  "logger": {"values": dict(self.logger.name_to_value), "counts": dict(self.logger.name_to_count)},
-                 "callbacks": _histories(self.callbacks), "wall_time_s": self.elapsed()}
+                 "callbacks": _histories(self.callbacks), "wall_time_s": self.elapsed(),
+                 "resumed_at": list((self.resume_state or {}).get("resumed_at", [])), "evaluated": evaluated}
         model = self.model
-        model.num_timesteps = done  # so that the resumed run counts on from here
+        counter, model.num_timesteps = model.num_timesteps, done  # so that the resumed run counts on from here
 
         def write(tmp: pathlib.Path) -> None:
             with open(tmp, "wb") as file:  # a file object: SB3 adds no ".zip"
@@ -453,20 +561,43 @@ class _TrainCheckpoint(_TimedCallback):
         try:
             write_file_atomically(self.path, write)
         finally:
-            model.num_timesteps = done + 1
+            model.num_timesteps = counter
 
 
 def read_resume_state(path: pathlib.Path) -> dict[str, Any]:
     """The :data:`RESUME_MEMBER` of a ``checkpoint.zip`` (``ModelFileError`` naming the file when it is not one)."""
     try:
         with zipfile.ZipFile(path) as archive:
-            state = json.loads(archive.read(RESUME_MEMBER))
+            state = parse_json(archive.read(RESUME_MEMBER), f"{path}: member {RESUME_MEMBER}")
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
         raise ModelFileError(f"{path}: not a checkpoint of `run_train` ({type(error).__name__}: {error}); pass --force "
                              "(force=True) to start over") from error
     if not isinstance(state, dict) or state.get("format") != _RESUME_FORMAT:
         raise ModelFileError(f"{path}: member {RESUME_MEMBER}: expected format {_RESUME_FORMAT!r}; pass --force to start over")
+    try:
+        _check_resume_state(state, f"{path}: member {RESUME_MEMBER}")
+    except ValueError as error:
+        raise ModelFileError(f"{error}; pass --force to start over") from None
     return state
+
+
+def _check_resume_state(state: dict[str, Any], where: str) -> None:
+    """Each field of a checkpoint's resume state has its type and range (``ValueError`` naming the field)."""
+    check_number(f"{where}: field 'num_timesteps'", state.get("num_timesteps"), low=0, integer=True)
+    check_number(f"{where}: field 'wall_time_s'", state.get("wall_time_s", 0.0), low=0.0)
+    resumed = state.get("resumed_at", [])
+    if not isinstance(resumed, list):
+        raise ValueError(f"{where}: field 'resumed_at': expected a list of steps, got {type(resumed).__name__}")
+    for step in resumed:
+        check_number(f"{where}: field 'resumed_at'", step, low=0, integer=True)
+    for key in ("rng", "callbacks", "logger"):
+        if not isinstance(state.get(key), dict):
+            raise ValueError(f"{where}: field '{key}': expected a JSON object, got {type(state.get(key)).__name__}")
+    logger = state["logger"]
+    if not all(isinstance(logger.get(key), dict) for key in ("values", "counts")):
+        raise ValueError(f"{where}: field 'logger': expected objects 'values' and 'counts'")
+    if not isinstance(state.get("evaluated", False), bool):
+        raise ValueError(f"{where}: field 'evaluated': expected true or false")
 
 
 class _PretrainCheckpoint(_TimedCallback):
@@ -477,18 +608,23 @@ class _PretrainCheckpoint(_TimedCallback):
     """
 
     def __init__(self, trainer: BisimPretrainer, path: pathlib.Path, sidecar: pathlib.Path, every: int,
-                 callbacks: Sequence[BaseCallback], total: int, wall_time_s: float = 0.0):
+                 callbacks: Sequence[BaseCallback], total: int, wall_time_s: float = 0.0,
+                 resumed_at: Sequence[int] = ()):
         super().__init__(wall_time_s)
         self.trainer, self.path, self.sidecar, self.every = trainer, path, sidecar, every
-        self.callbacks, self.total = callbacks, total
+        self.callbacks, self.total, self.resumed_at = callbacks, total, list(resumed_at)
 
     def _on_step(self) -> bool:
         step = self.trainer.num_timesteps
         if self.every and step % self.every == 0 and step < self.total:
-            write_json_atomically(self.sidecar, {"steps": step, "callbacks": _histories(self.callbacks),
-                                                 "wall_time_s": self.elapsed()})
-            self.trainer.save_checkpoint(self.path)
+            self.save()
         return True
+
+    def save(self) -> None:
+        """Write the histories (with the steps resumed at), then the checkpoint; at the end too (the final one)."""
+        write_json_atomically(self.sidecar, {"steps": self.trainer.num_timesteps, "callbacks": _histories(self.callbacks),
+                                             "wall_time_s": self.elapsed(), "resumed_at": self.resumed_at})
+        self.trainer.save_checkpoint(self.path)
 
 
 def _curve(pairs: Sequence[tuple[int, float]]) -> dict[str, list]:
@@ -517,7 +653,8 @@ def run_pretrain(config: PretrainConfig, out: str | os.PathLike, *, dataset: Off
     :param config: the run's settings
     :param out: the run folder
     :param dataset: the dataset, when already loaded (else ``config.dataset`` is loaded)
-    :param force: replace a finished run's ``encoder.pt`` / start over from scratch
+    :param force: replace a finished run's ``encoder.pt`` (or another kind of run's files) / start over from a
+        checkpoint of other settings (one of these settings is resumed)
     :param progress_bar: show a progress bar
     :param verbose: 1 prints the logs
     :param callback: more callbacks (after the diagnostics)
@@ -529,38 +666,58 @@ def run_pretrain(config: PretrainConfig, out: str | os.PathLike, *, dataset: Off
     # settings the objective refuses fail before any file is written
     pretrainer = PixelBisimPretrainer if isinstance(dataset, ImageDataset) else BisimPretrainer
     trainer = pretrainer(dataset, seed=config.seed, device=config.device, verbose=verbose, **config.objective)
-    with _run_folder(out, "encoder.pt", config, force, ("checkpoint.pt",)) as (folder, resume):
+    with _run_folder(out, _PRETRAIN, config, force) as (folder, resume):
         checkpoint, sidecar = folder / "checkpoint.pt", folder / "diagnostics.json"
         old_rows = _read_csv(folder / "progress.csv") if resume else []  # read before the logger truncates it
         trainer.logger = logger = make_logger(folder, verbose)
-        diagnostics: list[BaseCallback] = []
-        if config.diagnostics_every:
-            diagnostics = [EffectiveDimensionCallback(config.diagnostics_every)]
-            if trainer.is_bisimulation:  # the residual is a bisimulation objective's (a baseline has none)
-                diagnostics.append(BisimResidualCallback(config.diagnostics_every))
-        resumed_at: list[int] = []
-        saved: dict[str, Any] = {}
-        if resume:
-            trainer.load_checkpoint(checkpoint)
-            saved = _read_json(sidecar) or {}
-            # the start's evaluation of each diagnostic recomputes the checkpoint step's values
-            _restore_histories(diagnostics, saved.get("callbacks", {}), trainer.num_timesteps)
-            _replay_csv(logger, old_rows, trainer.num_timesteps, "bisim/steps")
-            resumed_at = [trainer.num_timesteps]
-            print(f"resuming from {checkpoint} at pretraining step {trainer.num_timesteps}")
+        diagnostics = _pretrain_diagnostics(trainer, config.diagnostics_every)
+        saved = _resume_pretrain(trainer, diagnostics, checkpoint, sidecar, old_rows) if resume else {}
+        resumed_at = [*_steps(saved.get("resumed_at")), trainer.num_timesteps] if resume else []
         saver = _PretrainCheckpoint(trainer, checkpoint, sidecar, config.checkpoint_freq, diagnostics, config.steps,
-                                    wall_time_s=float(saved.get("wall_time_s", 0.0)))
+                                    wall_time_s=float(saved.get("wall_time_s", 0.0)), resumed_at=resumed_at)
         encoder = trainer.learn(config.steps, callback=[*diagnostics, *callback, saver], progress_bar=progress_bar,
                                 log_interval=min(config.log_interval, config.steps))
+        saver.save()  # the final checkpoint: a run killed from here on resumes at its last step and finishes again
         _drop_off_schedule(diagnostics, resumed_at)
         encoder.save(folder / "encoder.pt", overwrite=True)
         curves = diagnostic_curves(diagnostics)
         wall = saver.elapsed()
         write_json_atomically(sidecar, {"steps": trainer.num_timesteps, "callbacks": _histories(diagnostics),
                                         "curves": curves, "resumed_at": resumed_at, "wall_time_s": wall})
-        checkpoint.unlink(missing_ok=True)
+        checkpoint.unlink(missing_ok=True)  # last: the run is finished
         logger.close()
         return PretrainResult(encoder, folder / "encoder.pt", curves, resumed_at, wall)
+
+
+def _pretrain_diagnostics(trainer: BisimPretrainer, every: int) -> list[BaseCallback]:
+    """The pretraining's diagnostics every ``every`` steps (none for 0): the effective dimension, and the
+    bisimulation residual for a bisimulation objective (a baseline has none)."""
+    if not every:
+        return []
+    diagnostics: list[BaseCallback] = [EffectiveDimensionCallback(every)]
+    if trainer.is_bisimulation:
+        diagnostics.append(BisimResidualCallback(every))
+    return diagnostics
+
+
+def _resume_pretrain(trainer: BisimPretrainer, diagnostics: Sequence[BaseCallback], checkpoint: pathlib.Path,
+                     sidecar: pathlib.Path, old_rows: list[dict[str, str]]) -> dict[str, Any]:
+    """Load the checkpoint, the diagnostics' histories and the csv rows up to its step; return the sidecar's record."""
+    trainer.load_checkpoint(checkpoint)
+    saved = _read_json(sidecar)
+    saved = saved if isinstance(saved, dict) else {}
+    # the start's evaluation of each diagnostic recomputes the checkpoint step's values
+    _restore_histories(diagnostics, saved.get("callbacks", {}), trainer.num_timesteps)
+    _replay_csv(trainer.logger, old_rows, trainer.num_timesteps, "bisim/steps")
+    print(f"resuming from {checkpoint} at pretraining step {trainer.num_timesteps}")
+    return saved
+
+
+def _steps(value: Any) -> list[int]:
+    """The steps of a saved ``resumed_at`` (what is not a list of integers reads as none)."""
+    if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        return []
+    return list(value)
 
 
 def finished_pretrain(out: str | os.PathLike) -> dict[str, dict[str, list]] | None:
@@ -700,7 +857,8 @@ def run_train(config: TrainConfig, out: str | os.PathLike, *, dataset: OfflineDa
     :param config: the run's settings
     :param out: the run folder
     :param dataset: the dataset, when already loaded (else ``config.dataset`` is loaded)
-    :param force: replace a finished run's ``model.zip`` / start over from scratch
+    :param force: replace a finished run's ``model.zip`` (or another kind of run's files) / start over from a
+        checkpoint of other settings (one of these settings is resumed)
     :param progress_bar: show progress bars
     :param verbose: 1 prints the logs
     :param allow_pickle: let the checkpoint's SB3 entries be unpickled (only for checkpoints you trust)
@@ -716,51 +874,77 @@ def run_train(config: TrainConfig, out: str | os.PathLike, *, dataset: OfflineDa
     if config.eval_freq >= 0 and env_id is None:
         raise ValueError(f"{dataset.source}: the dataset names no env to evaluate in: pass an env id, or eval_freq=-1")
     _check_algo(config, dataset)
+    if config.encoder is not None and config.algo == "td3bc":
+        read_encoder_file(config.encoder)  # a bad encoder file (NaN weights, a bad config) fails before any folder
     config = dataclasses.replace(config, env_id=env_id)  # run.json names the env (``sb3-bisim evaluate`` reads it)
-    # a run killed while pretraining, or between the stages, resumes too
-    checkpoints = ("checkpoint.zip", "pretrain/checkpoint.pt", "pretrain/encoder.pt")
-    with _run_folder(out, "model.zip", config, force, checkpoints) as (folder, resume):
+    with _run_folder(out, _TRAIN, config, force) as (folder, resume):
         encoder, curves, pretrain_timing = _encoder_stage(config, folder, dataset, resume, progress_bar, verbose)
         checkpoint = folder / "checkpoint.zip"
-        resume = checkpoint.exists()
-        old_rows = _read_csv(folder / "progress.csv") if resume else []
-        state = read_resume_state(checkpoint) if resume else None
-        if resume:
-            algo = DrQBC if config.algo == "drqbc" else TD3BC
-            model = algo.load(checkpoint, dataset=dataset, device=config.device, allow_pickle=allow_pickle)
-        else:
-            model = _new_model(config, env_id, dataset, encoder, verbose)
-        model.set_logger(make_logger(folder, verbose))
+        model, state = _train_model(config, checkpoint, dataset, encoder, allow_pickle, verbose)
         evaluation = _make_evaluation(config, env_id, dataset)
         tracked = [evaluation] if evaluation is not None else []
         resumed_at: list[int] = []
         if state is not None:
             _restore_histories(tracked, state["callbacks"], model.num_timesteps + 1)
-            _replay_csv(model.logger, old_rows, model.num_timesteps, "time/total_timesteps")
-            resumed_at = [*state.get("resumed_at", []), model.num_timesteps]
-            state["resumed_at"] = resumed_at
+            resumed_at = state["resumed_at"] = [*_steps(state.get("resumed_at")), model.num_timesteps]
             print(f"resuming from {checkpoint} at step {model.num_timesteps}")
         saver = _TrainCheckpoint(checkpoint, config.checkpoint_freq, tracked,
                                  wall_time_s=state["wall_time_s"] if state else 0.0, resume_state=state)
         remaining = config.steps - model.num_timesteps
         if remaining > 0:
             model.learn(remaining, callback=[*tracked, *callback, saver], log_interval=config.log_interval,
-                        reset_num_timesteps=not resume, progress_bar=progress_bar)
-        _final_evaluation(model, evaluation, config.final_eval_episodes or config.eval_episodes)
-        model_path = folder / "model.zip"
-        write_file_atomically(model_path, lambda tmp: _save_to(model, tmp))
-        wall = saver.elapsed()
-        result = TrainResult(model, model_path, _eval_record(evaluation), curves, resumed_at, wall,
-                             pretrain_timing.get("wall_time_s"), pretrain_timing.get("resumed_at", []))
-        write_json_atomically(folder / "result.json", dict(
-            final_normalized_score=result.final_normalized_score, eval=result.evaluations, diagnostics=curves,
-            resumed_at=resumed_at, wall_time_s=wall, steps=model.num_timesteps,
-            pretrain_wall_time_s=result.pretrain_wall_time_s, pretrain_resumed_at=result.pretrain_resumed_at))
-        checkpoint.unlink(missing_ok=True)
+                        reset_num_timesteps=state is None, progress_bar=progress_bar)
+        if not (state or {}).get("evaluated"):  # else the final checkpoint holds the final evaluation already
+            _final_evaluation(model, evaluation, config.final_eval_episodes or config.eval_episodes)
+            _final_checkpoint(saver, model)
+        result = _finish_train(model, folder, _eval_record(evaluation), curves, resumed_at, saver.elapsed(),
+                               pretrain_timing)
+        checkpoint.unlink(missing_ok=True)  # last: the run is finished
         model.logger.close()
         if evaluation is not None:
             evaluation.eval_env.close()  # this run's env: its renderer goes now, not when the collector gets to it
         return result
+
+
+def _train_model(config: TrainConfig, checkpoint: pathlib.Path, dataset: OfflineDataset, encoder: pathlib.Path | None,
+                 allow_pickle: bool, verbose: int) -> tuple[TD3BC, dict[str, Any] | None]:
+    """The model, logging to the run folder: loaded from ``checkpoint`` with its resume state (and the interrupted
+    run's csv rows up to its step), or new (state None)."""
+    folder = checkpoint.parent
+    if not checkpoint.exists():
+        model = _new_model(config, config.env_id, dataset, encoder, verbose)
+        model.set_logger(make_logger(folder, verbose))
+        return model, None
+    old_rows = _read_csv(folder / "progress.csv")  # read before the logger truncates it
+    state = read_resume_state(checkpoint)
+    algo = DrQBC if config.algo == "drqbc" else TD3BC
+    model = algo.load(checkpoint, dataset=dataset, device=config.device, allow_pickle=allow_pickle)
+    model.set_logger(make_logger(folder, verbose))
+    _replay_csv(model.logger, old_rows, model.num_timesteps, "time/total_timesteps")
+    return model, state
+
+
+def _final_checkpoint(saver: _TrainCheckpoint, model: TD3BC) -> None:
+    """The checkpoint after the final evaluation: a run killed while writing its result resumes from it and only
+    writes the result again (the same model, the same evaluations)."""
+    if getattr(saver, "model", None) is None:  # learn did not run
+        saver.init_callback(model)
+    saver.save(model.num_timesteps, evaluated=True)
+
+
+def _finish_train(model: TD3BC, folder: pathlib.Path, evaluations: dict[str, list], curves: dict[str, dict[str, list]],
+                  resumed_at: list[int], wall: float, pretrain_timing: dict[str, Any]) -> TrainResult:
+    """Write ``model.zip``, then ``result.json`` (each atomically; the final checkpoint is still there, so a kill
+    in between leaves a folder that the rerun finishes)."""
+    model_path = folder / "model.zip"
+    write_file_atomically(model_path, lambda tmp: _save_to(model, tmp))
+    result = TrainResult(model, model_path, evaluations, curves, resumed_at, wall,
+                         pretrain_timing.get("wall_time_s"), pretrain_timing.get("resumed_at", []))
+    write_json_atomically(folder / "result.json", dict(
+        final_normalized_score=result.final_normalized_score, eval=result.evaluations, diagnostics=curves,
+        resumed_at=resumed_at, wall_time_s=wall, steps=model.num_timesteps,
+        pretrain_wall_time_s=result.pretrain_wall_time_s, pretrain_resumed_at=result.pretrain_resumed_at))
+    return result
 
 
 def _save_to(model: TD3BC, tmp: pathlib.Path) -> None:

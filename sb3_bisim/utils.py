@@ -263,7 +263,19 @@ def atomic_torch_save(payload: Any, path: str | os.PathLike, *, overwrite: bool 
     :param overwrite: replace an existing file
     :return: ``path``
     """
-    return write_file_atomically(path, lambda tmp: th.save(payload, tmp), overwrite=overwrite)
+    return write_file_atomically(path, lambda tmp: _torch_save(payload, tmp), overwrite=overwrite)
+
+
+def _torch_save(payload: Any, tmp: pathlib.Path) -> None:
+    """``th.save`` through a Python file object, so that a failed write (a full disk) is the file's ``OSError``, not
+    the ``RuntimeError`` torch's zip writer raises on top of it."""
+    try:
+        with open(tmp, "wb") as file:
+            th.save(payload, file)
+    except RuntimeError as error:
+        if isinstance(error.__context__, OSError):
+            raise error.__context__ from None
+        raise
 
 
 def lock_name(path: str | os.PathLike) -> pathlib.Path:

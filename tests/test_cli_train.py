@@ -147,8 +147,8 @@ def test_evaluate_prints_mean_return_and_its_normalised_score(model_run, capsys,
     assert score == pytest.approx(normalized_score(mean, *reference_scores("Hopper-v5")), abs=0.06)
     result = json.loads((tmp_path / "e.json").read_text())
     assert len(result["returns"]) == 2 and result["mean_return"] == pytest.approx(np.mean(result["returns"]))
-    # same seed, same episodes
-    assert main(args) == 0
+    # same seed, same episodes (--force: evaluate --json no longer replaces a file without it)
+    assert main([*args, "--force"]) == 0
     assert json.loads((tmp_path / "e.json").read_text())["returns"] == result["returns"]
 
 

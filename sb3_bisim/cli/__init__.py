@@ -11,9 +11,10 @@ import os
 import sys
 from collections.abc import Sequence
 
+from sb3_bisim.checks import printable
 from sb3_bisim.cli import datasets, evaluate, pretrain, train
 from sb3_bisim.cli.common import EXIT_USAGE, Parser, UsageError
-from sb3_bisim.errors import SB3BisimError
+from sb3_bisim.errors import SB3BisimError, TrainingDivergedError
 from sb3_bisim.version import __version__
 
 #: the subcommands' modules, in the order ``--help`` lists them
@@ -34,7 +35,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line.
 
     :param argv: arguments (default ``sys.argv[1:]``)
-    :return: the exit code (0 success, 2 bad input, 130 interrupted)
+    :return: the exit code (0 success, 1 training diverged, 2 bad input, 130 interrupted)
     """
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     parser = build_parser()
@@ -45,12 +46,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (SB3BisimError, ValueError, OSError, MemoryError) as exc:
-        msg = " ".join(str(exc).split()) or type(exc).__name__
+        # one line, and nothing a terminal would act on: messages quote names read from files
+        msg = printable(" ".join(str(exc).split())) or type(exc).__name__
         print(f"sb3-bisim: error: {msg}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_FAILED if isinstance(exc, TrainingDivergedError) else EXIT_USAGE
     except KeyboardInterrupt:
         print("sb3-bisim: interrupted", file=sys.stderr)
         return 130
 
 
-__all__ = ["EXIT_USAGE", "SUBCOMMANDS", "UsageError", "build_parser", "main"]
+#: exit code of a run that failed for another reason than its input (a training that diverged)
+EXIT_FAILED = 1
+
+__all__ = ["EXIT_FAILED", "EXIT_USAGE", "SUBCOMMANDS", "UsageError", "build_parser", "main"]

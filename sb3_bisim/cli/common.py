@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import math
+import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
+
+import torch as th
 
 from sb3_bisim.errors import SB3BisimError
 
@@ -24,25 +29,65 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-def positive(name: str, value: int) -> int:
-    """``value``, or a ``UsageError`` naming the option when it is not a positive integer."""
-    if value <= 0:
-        raise UsageError(f"{name}: expected a positive integer, got {value}")
-    return value
+#: the largest seed numpy takes (``np.random.seed`` refuses more), and the largest count an option takes (int64)
+SEED_MAX, COUNT_MAX = 2**32 - 1, 2**63 - 1
+#: what ``--device`` accepts
+DEVICE_PATTERN = re.compile(r"auto|cpu|mps|cuda(:\d+)?")
 
 
-def non_negative(name: str, value: int) -> int:
-    """``value``, or a ``UsageError`` naming the option when it is negative."""
-    if value < 0:
-        raise UsageError(f"{name}: expected 0 (off) or a positive integer, got {value}")
-    return value
+def integer(low: int, high: int = COUNT_MAX, expected: str | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an integer in ``[low, high]``, else a one-line error naming the option."""
+    expected = expected or (f"an integer >= {low}" if high == COUNT_MAX else f"an integer in [{low}, {high}]")
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
 
 
-def expectile(name: str, value: float | None) -> float | None:
-    """``value`` (None allowed: the objective's default), or a ``UsageError`` when it is not in [0, 1)."""
-    if value is not None and not 0.0 <= value < 1.0:
-        raise UsageError(f"{name}: expected a value in [0, 1), got {value}")
-    return value
+def number(low: float, high: float = math.inf, *, high_open: bool = False) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number in ``[low, high]`` (``[low, high)`` with ``high_open``), else a
+    one-line error naming the option (NaN and infinities are refused)."""
+    if high == math.inf:
+        expected = f"a finite number >= {low:g}"
+    else:
+        expected = f"a number in [{low:g}, {high:g}{')' if high_open else ']'}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and low <= value and (value < high if high_open else value <= high)):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
+
+
+#: argparse ``type``s of the common kinds of options
+positive_int = integer(1, expected="a positive integer")
+non_negative_int = integer(0, expected="0 (off) or a positive integer")
+seed = integer(0, SEED_MAX, expected=f"an integer in [0, {SEED_MAX}] (numpy's seed range)")
+non_negative_number = number(0.0)
+unit_interval = number(0.0, 1.0, high_open=True)
+
+
+def device(text: str) -> str:
+    """An argparse ``type``: ``cpu``, ``cuda``, ``cuda:N``, ``mps`` or ``auto``; ``mps`` only where torch has it."""
+    if not DEVICE_PATTERN.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"expected cpu, cuda, cuda:N, mps or auto, got {text!r}")
+    if text == "mps" and not th.backends.mps.is_available():
+        raise argparse.ArgumentTypeError("mps: not available on this machine; expected cpu, cuda, cuda:N or auto")
+    if text.startswith("cuda:") and th.cuda.is_available() and int(text[5:]) >= th.cuda.device_count():
+        raise argparse.ArgumentTypeError(f"{text}: this machine has {th.cuda.device_count()} CUDA device(s)")
+    return text
 
 
 #: what ``--reward-scaling`` accepts (``none``: raw rewards)
@@ -58,9 +103,11 @@ def add_run_options(p: argparse.ArgumentParser, result: str) -> None:
     """``--out``, ``--force``, ``--seed``, ``--device``, ``--no-progress`` and ``--verbose``."""
     p.add_argument("--out", type=Path, default=None,
                    help=f"run folder for {result}, progress.csv and tensorboard logs (default runs/<command>-<UTC time>)")
-    p.add_argument("--force", action="store_true", help=f"replace {result} in an existing --out, or start over")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--device", default="auto", help="cpu, cuda, ... or auto (default)")
+    p.add_argument("--force", action="store_true",
+                   help=f"replace {result} (or another kind of run's result) in an existing --out, or start over from "
+                        "a checkpoint of other settings (a checkpoint of the same settings is resumed)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
+    p.add_argument("--device", type=device, default="auto", help="cpu, cuda, cuda:N, mps or auto (default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--verbose", type=int, default=0, choices=(0, 1), help="1: print the logs to stdout too")
 

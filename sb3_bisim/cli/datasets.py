@@ -7,24 +7,25 @@ import json
 from pathlib import Path
 from typing import Any
 
-from sb3_bisim.cli.common import Parser, UsageError
+from sb3_bisim.checks import printable
+from sb3_bisim.cli.common import Parser, UsageError, positive_int, seed
 from sb3_bisim.data import load_dataset
 from sb3_bisim.data.generate import make_dataset
-from sb3_bisim.data.registry import DATASETS, available, cached_path
+from sb3_bisim.data.registry import DATASETS, RECIPES, available, cached_path
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    print(f"{'id':28s} {'env':15s} {'level':14s} {'policy':9s} cached")
+    print(f"{'id':36s} {'env':15s} {'level':14s} {'recipe':8s} {'policy':9s} cached")
     for dataset_id, spec in DATASETS.items():
         cached = cached_path(dataset_id)
-        print(f"{dataset_id:28s} {spec.env_id:15s} {spec.level:14s} {'yes' if available(dataset_id) else 'missing':9s} "
-              f"{cached if cached.exists() else '-'}")
+        recipe = spec.recipe if spec.policy_files and spec.level != "medium-replay" else "-"
+        print(f"{dataset_id:36s} {spec.env_id:15s} {spec.level:14s} {recipe:8s} "
+              f"{'yes' if available(dataset_id) else 'missing':9s} {cached if cached.exists() else '-'}")
+    print(f"\nrecipes: {'; '.join(f'{name}: {text}' for name, text in RECIPES.items())}")
     return 0
 
 
 def _cmd_make(args: argparse.Namespace) -> int:
-    if args.size is not None and args.size <= 0:
-        raise UsageError(f"--size: expected a positive number of transitions, got {args.size}")
     path = make_dataset(args.id, size=args.size, seed=args.seed, out=args.out, format=args.format, force=args.force,
                         progress_bar=not args.no_progress)
     print(path)
@@ -38,15 +39,16 @@ def _cmd_info(args: argparse.Namespace) -> int:
     dataset = load_dataset(path)
     summary = dataset.summary()
     score = summary["normalized_score"]
-    print(f"source:           {dataset.source}")
+    print(f"source:           {printable(str(dataset.source))}")
     print(f"env:              {dataset.env_id}")
+    print(f"recipe:           {dataset.metadata.get('recipe', '-')!s:.40}")
     print(f"transitions:      {summary['transitions']}")
     print(f"episodes:         {summary['episodes']} ({summary['terminals']} terminal)")
     print(f"mean return:      {summary['mean_return']:.2f} +- {summary['std_return']:.2f}")
     print(f"normalised score: {'-' if score is None else f'{score:.1f}'}")
     print(f"obs / act dims:   {dataset.observations.shape[1]} / {dataset.actions.shape[1]}")
     if dataset.infos:
-        print(f"infos:            {', '.join(sorted(dataset.infos))}")
+        print(f"infos:            {printable(', '.join(sorted(dataset.infos)))}")
     print("metadata:         " + json.dumps(dataset.metadata, indent=2, default=str).replace("\n", "\n                  "))
     return 0
 
@@ -59,8 +61,9 @@ def add(sub: Any) -> None:
     p_list.set_defaults(func=_cmd_list)
     p_make = dsub.add_parser("make", help="generate a dataset (default: into the cache $SB3_BISIM_DATA)")
     p_make.add_argument("id", help="dataset id, e.g. hopper-medium-v5")
-    p_make.add_argument("--size", type=int, default=None, help="number of transitions (default 1M; medium-expert 2M)")
-    p_make.add_argument("--seed", type=int, default=0)
+    p_make.add_argument("--size", type=positive_int, default=None,
+                        help="number of transitions (default 1M; medium-expert 2M)")
+    p_make.add_argument("--seed", type=seed, default=0)
     p_make.add_argument("--out", type=Path, default=None, help="output file (.hdf5) or folder")
     p_make.add_argument("--format", choices=("d4rl", "minari"), default="d4rl")
     p_make.add_argument("--force", action="store_true", help="replace an existing output")

@@ -11,10 +11,11 @@ from sb3_bisim.cli.common import (
     REWARD_SCALINGS,
     add_run_options,
     default_out,
-    expectile,
-    non_negative,
-    positive,
+    non_negative_int,
+    non_negative_number,
+    positive_int,
     reward_scaling,
+    unit_interval,
 )
 from sb3_bisim.experiment import PretrainConfig, run_pretrain
 
@@ -24,7 +25,7 @@ def objective_settings(args: argparse.Namespace, prefix: str = "") -> dict[str, 
     what is left out takes the objective's default."""
     settings: dict[str, Any] = {"objective": getattr(args, f"{prefix}objective")}
     value = getattr(args, f"{prefix}expectile")
-    if expectile(f"--{prefix.replace('_', '-')}expectile", value) is not None:
+    if value is not None:
         settings["expectile"] = value
     scaling = getattr(args, f"{prefix}reward_scaling")
     if scaling is not None:
@@ -34,17 +35,14 @@ def objective_settings(args: argparse.Namespace, prefix: str = "") -> dict[str, 
         value = getattr(args, f"{prefix}{name}", None)
         if value is not None and value is not False:
             settings[name] = value
-    if "batch_size" in settings:
-        positive(f"--{prefix.replace('_', '-')}batch-size", settings["batch_size"])
     return settings
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    config = PretrainConfig(args.dataset, objective_settings(args), steps=positive("--steps", args.steps), seed=args.seed,
-                            diagnostics_every=non_negative("--diagnostics-every", args.diagnostics_every),
-                            log_interval=positive("--log-interval", args.log_interval),
-                            checkpoint_freq=non_negative("--checkpoint-freq", args.checkpoint_freq), device=args.device,
-                            frame_stack=positive("--frame-stack", args.frame_stack))
+    # every number was checked by its option's type (cli.common) before this point: no folder exists yet
+    config = PretrainConfig(args.dataset, objective_settings(args), steps=args.steps, seed=args.seed,
+                            diagnostics_every=args.diagnostics_every, log_interval=args.log_interval,
+                            checkpoint_freq=args.checkpoint_freq, device=args.device, frame_stack=args.frame_stack)
     result = run_pretrain(config, default_out(args.out, "pretrain"), force=args.force,
                           progress_bar=not args.no_progress, verbose=args.verbose)
     message = f"encoder: {result.encoder_path} ({config.objective['objective']}, {result.encoder.features_dim} features"
@@ -57,13 +55,13 @@ def _cmd(args: argparse.Namespace) -> int:
 
 def add_objective_options(p: argparse.ArgumentParser, prefix: str = "") -> None:
     """The objective's options (``--objective`` ... or, with ``prefix="pretrain-"``, ``--pretrain-objective`` ...)."""
-    p.add_argument(f"--{prefix}expectile", type=float, default=None,
+    p.add_argument(f"--{prefix}expectile", type=unit_interval, default=None,
                    help="tau of the expectile loss: 0.5 plain MSE, > 0.5 EBS (default: the paper's, 0.6 for SimSR and "
                         "0.7 for MICo)")
     p.add_argument(f"--{prefix}reward-scaling", choices=REWARD_SCALINGS, default=None,
                    help="normalisation of the objective's rewards: minmax (RS), standardize, none (default: the "
                         "paper's, minmax for SimSR and none for MICo)")
-    p.add_argument(f"--{prefix}reward-scale", type=float, default=None,
+    p.add_argument(f"--{prefix}reward-scale", type=non_negative_number, default=None,
                    help="c_r (default 1 - gamma with reward scaling, else 1)")
     p.add_argument(f"--{prefix}terminal-mask", action="store_true",
                    help="drop the next-state term of pairs touching a terminal transition")
@@ -80,7 +78,7 @@ def add_objective_options(p: argparse.ArgumentParser, prefix: str = "") -> None:
 
 def add_frame_stack_option(p: argparse.ArgumentParser) -> None:
     """``--frame-stack``: the frames per observation of an image dataset."""
-    p.add_argument("--frame-stack", type=int, default=3,
+    p.add_argument("--frame-stack", type=positive_int, default=3,
                    help="image datasets (a pixel dataset id or file, V-D4RL files): frames stacked per observation "
                         "(default 3; ignored for states)")
 
@@ -100,13 +98,16 @@ def add(sub: Any) -> None:
                         "read none of the bisimulation options)")
     add_objective_options(p)
     add_frame_stack_option(p)
-    p.add_argument("--gamma", type=float, default=None, help="c_k, the discount of the next-state distance (default 0.99)")
-    p.add_argument("--steps", type=int, default=100_000, help="gradient steps (default 100000, the paper's)")
-    p.add_argument("--batch-size", type=int, default=None, help="transitions per batch, all pairs used (default 256)")
-    p.add_argument("--learning-rate", type=float, default=None, help="Adam's learning rate (default 3e-4)")
-    p.add_argument("--diagnostics-every", type=int, default=1000,
+    p.add_argument("--gamma", type=unit_interval, default=None,
+                   help="c_k, the discount of the next-state distance (default 0.99)")
+    p.add_argument("--steps", type=positive_int, default=100_000, help="gradient steps (default 100000, the paper's)")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="transitions per batch, all pairs used (default 256)")
+    p.add_argument("--learning-rate", type=non_negative_number, default=None, help="Adam's learning rate (default 3e-4)")
+    p.add_argument("--diagnostics-every", type=non_negative_int, default=1000,
                    help="log the effective dimension and the bisimulation residual every this many steps (0: off)")
-    p.add_argument("--log-interval", type=int, default=1000, help="log bisim/loss every this many steps (default 1000)")
-    p.add_argument("--checkpoint-freq", type=int, default=10_000, help="steps between checkpoints (default 10000; 0: off)")
+    p.add_argument("--log-interval", type=positive_int, default=1000,
+                   help="log bisim/loss every this many steps (default 1000)")
+    p.add_argument("--checkpoint-freq", type=non_negative_int, default=10_000,
+                   help="steps between checkpoints (default 10000; 0: off)")
     add_run_options(p, "encoder.pt")
     p.set_defaults(func=_cmd)

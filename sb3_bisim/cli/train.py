@@ -10,7 +10,15 @@ from typing import Any
 import gymnasium as gym
 
 from sb3_bisim.bisim.objective import ALL_OBJECTIVES
-from sb3_bisim.cli.common import UsageError, add_run_options, default_out, non_negative, positive
+from sb3_bisim.cli.common import (
+    UsageError,
+    add_run_options,
+    default_out,
+    integer,
+    non_negative_int,
+    non_negative_number,
+    positive_int,
+)
 from sb3_bisim.cli.pretrain import add_frame_stack_option, add_objective_options, objective_settings
 from sb3_bisim.data.loading import is_image_source
 from sb3_bisim.experiment import TrainConfig, run_train
@@ -30,12 +38,9 @@ def _config(args: argparse.Namespace) -> TrainConfig:
         raise UsageError(f"--encoder {args.encoder}: no such file")
     pretrain = None
     if args.pretrain_objective is not None:
-        pretrain = dict(objective_settings(args, prefix="pretrain_"),
-                        steps=positive("--pretrain-steps", args.pretrain_steps))
+        pretrain = dict(objective_settings(args, prefix="pretrain_"), steps=args.pretrain_steps)
     _check_env(args.env)
-    if args.eval_freq < -1:
-        raise UsageError(f"--eval-freq: expected -1 (never), 0 (only at the end) or a positive integer, got {args.eval_freq}")
-    td3bc: dict[str, Any] = dict(batch_size=positive("--batch-size", args.batch_size), alpha=args.alpha)
+    td3bc: dict[str, Any] = dict(batch_size=args.batch_size, alpha=args.alpha)
     if args.reward_scaling != "none":
         td3bc["reward_scaling"] = args.reward_scaling
     algo = args.algo
@@ -49,12 +54,11 @@ def _config(args: argparse.Namespace) -> TrainConfig:
             raise UsageError(f"--normalize-features: expected a state dataset (TD3BC), got algo {algo} (DrQ+BC's trunk "
                              "normalises image features itself)")
         td3bc["normalize_features"] = True
-    return TrainConfig(args.dataset, env_id=args.env, steps=positive("--steps", args.steps), algo=algo,
-                       frame_stack=positive("--frame-stack", args.frame_stack),
+    # every number was checked by its option's type (cli.common) before this point: no folder exists yet
+    return TrainConfig(args.dataset, env_id=args.env, steps=args.steps, algo=algo, frame_stack=args.frame_stack,
                        encoder=None if args.encoder is None else str(args.encoder), pretrain=pretrain, td3bc=td3bc,
-                       seed=args.seed, eval_freq=args.eval_freq, eval_episodes=positive("--eval-episodes", args.eval_episodes),
-                       log_interval=positive("--log-interval", args.log_interval),
-                       checkpoint_freq=non_negative("--checkpoint-freq", args.checkpoint_freq), device=args.device)
+                       seed=args.seed, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes,
+                       log_interval=args.log_interval, checkpoint_freq=args.checkpoint_freq, device=args.device)
 
 
 def _cmd(args: argparse.Namespace) -> int:
@@ -90,23 +94,24 @@ def add(sub: Any) -> None:
                    help="the learner: auto (default) trains DrQ+BC (V-D4RL's configuration) on an image dataset and "
                         "TD3+BC on states")
     add_frame_stack_option(p)
-    p.add_argument("--pretrain-steps", type=int, default=100_000, help="with --pretrain-objective (default 100000)")
-    p.add_argument("--pretrain-batch-size", type=int, default=None,
+    p.add_argument("--pretrain-steps", type=positive_int, default=100_000, help="with --pretrain-objective (default 100000)")
+    p.add_argument("--pretrain-batch-size", type=positive_int, default=None,
                    help="with --pretrain-objective: transitions per pretraining batch, all pairs used (default 256)")
-    p.add_argument("--steps", type=int, default=1_000_000, help="TD3+BC gradient steps (default 1000000)")
-    p.add_argument("--batch-size", type=int, default=256, help="minibatch size (default 256)")
-    p.add_argument("--alpha", type=float, default=2.5, help="TD3+BC's alpha (default 2.5)")
+    p.add_argument("--steps", type=positive_int, default=1_000_000, help="TD3+BC gradient steps (default 1000000)")
+    p.add_argument("--batch-size", type=positive_int, default=256, help="minibatch size (default 256)")
+    p.add_argument("--alpha", type=non_negative_number, default=2.5, help="TD3+BC's alpha (default 2.5)")
     p.add_argument("--reward-scaling", choices=("minmax", "standardize", "none"), default="none",
                    help="rewards TD3+BC learns from: none (raw, default), or minmax / standardize (the paper's pipeline "
                         "trains on the objective's normalised rewards)")
     p.add_argument("--normalize-features", action="store_true",
                    help="with --encoder or --pretrain-objective: TD3+BC on the frozen features normalised with their "
                         "mean and std over the dataset (as raw states are); off by default, as in the paper")
-    p.add_argument("--eval-freq", type=int, default=5000,
+    p.add_argument("--eval-freq", type=integer(-1, expected="-1 (never), 0 (only at the end) or a positive integer"),
+                   default=5000,
                    help="evaluate every this many steps (default 5000; 0: only at the end, -1: never)")
-    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default 10)")
-    p.add_argument("--log-interval", type=int, default=1000, help="write the train/* logs every this many steps")
-    p.add_argument("--checkpoint-freq", type=int, default=50_000,
+    p.add_argument("--eval-episodes", type=positive_int, default=10, help="episodes per evaluation (default 10)")
+    p.add_argument("--log-interval", type=positive_int, default=1000, help="write the train/* logs every this many steps")
+    p.add_argument("--checkpoint-freq", type=non_negative_int, default=50_000,
                    help="save OUT/checkpoint.zip every this many steps (0: off); rerunning an interrupted command "
                         "resumes from it (use a multiple of --eval-freq to keep the evaluation schedule)")
     p.add_argument("--allow-pickle", action="store_true",

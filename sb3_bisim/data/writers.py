@@ -4,13 +4,19 @@ Files are written under a temporary name in the target's folder, flushed to disk
 (:func:`sb3_bisim.utils.write_file_atomically`), so an interrupted write leaves either the old file or the new
 one under the final name, never half a file. Without ``overwrite`` the last step is create-exclusive: of two
 writers to one path exactly one succeeds, the other gets :class:`~sb3_bisim.errors.OutputExistsError`.
+
+HDF5 is written through a Python file object, so that a full disk (or a file-size limit) is an ``OSError`` naming
+the target, with the temporary removed, rather than an error inside the HDF5 library (whose cleanup after a failed
+write crashed the process with a segmentation fault).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -67,11 +73,25 @@ def save_dataset(
     if (path.exists() or path.is_symlink()) and not overwrite:
         raise OutputExistsError(f"{path}: already exists; pass overwrite=True to replace it")
     own_metadata = _metadata_json(dataset, path)  # fails on unserialisable metadata before anything is written
-    if format == "d4rl":
-        write_file_atomically(path, lambda tmp: _write_d4rl(dataset, tmp, own_metadata), overwrite=overwrite)
-    else:
-        write_folder_atomically(path, lambda tmp: _write_minari(dataset, tmp, path, own_metadata), overwrite=overwrite)
+    try:
+        if format == "d4rl":
+            write_file_atomically(path, lambda tmp: _write_d4rl(dataset, tmp, own_metadata), overwrite=overwrite)
+        else:
+            write_folder_atomically(path, lambda tmp: _write_minari(dataset, tmp, path, own_metadata),
+                                    overwrite=overwrite)
+    except FileExistsError:
+        raise
+    except OSError as error:  # a full disk, a file-size limit...: nothing was left under the final name
+        reason = error.strerror or str(error)
+        raise OSError(error.errno, f"{path}: not written ({reason}); nothing was left under that name") from None
     return path
+
+
+@contextlib.contextmanager
+def _hdf5_file(path: pathlib.Path, **kwargs: Any) -> Iterator[h5py.File]:
+    """A new HDF5 file at ``path`` written through a Python file object: a failed write raises ``OSError`` here."""
+    with open(path, "w+b") as stream, h5py.File(stream, "w", **kwargs) as file:  # h5py reads back too
+        yield file
 
 
 # --------------------------------------------------------------------------- metadata
@@ -98,7 +118,7 @@ def _float_or_none(value: float | None) -> float | None:
 
 # --------------------------------------------------------------------------- D4RL HDF5
 def _write_d4rl(dataset: OfflineDataset, target: pathlib.Path, own_metadata: dict[str, Any]) -> None:
-    with h5py.File(target, "w") as file:
+    with _hdf5_file(target) as file:
         file.create_dataset("observations", data=dataset.observations)
         file.create_dataset("actions", data=dataset.actions)
         file.create_dataset("rewards", data=dataset.rewards)
@@ -119,7 +139,7 @@ def _write_minari(dataset: OfflineDataset, tmp: pathlib.Path, final: pathlib.Pat
     data_dir.mkdir()
     ends = np.flatnonzero(dataset.episode_ends())
     starts = np.concatenate([[0], ends[:-1] + 1])
-    with h5py.File(data_dir / MINARI_DATA_FILE, "w", track_order=True) as file:
+    with _hdf5_file(data_dir / MINARI_DATA_FILE, track_order=True) as file:
         for index, (start, end) in enumerate(zip(starts, ends, strict=True)):
             rows = slice(start, end + 1)
             group = file.create_group(f"episode_{index}")
