@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-__all__ = ["MAX_JSON_DEPTH", "check_finite_tensors", "check_number", "parse_json"]
+__all__ = ["MAX_JSON_DEPTH", "check_finite_tensors", "check_number", "parse_json", "printable"]
 
 #: the deepest nesting of lists and objects accepted in a JSON record read from a file (ours nest a few levels)
 MAX_JSON_DEPTH = 32
@@ -91,3 +91,12 @@ def _check_depth(value: Any, where: str) -> None:
         if not level:
             return
     raise ValueError(f"{where}: expected JSON nested at most {MAX_JSON_DEPTH} levels, got deeper")
+
+
+def printable(text: str) -> str:
+    """``text`` with every character a terminal would act on (escape sequences, carriage returns, bells...)
+    written as its Python escape, so that a name read from a file cannot rewrite what a terminal shows.
+
+    :param text: a message that may quote values read from files
+    """
+    return "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in text)

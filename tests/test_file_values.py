@@ -114,3 +114,23 @@ def test_saved_metadata_round_trips(tmp_path):
     path = save_dataset(dataset, tmp_path / "ok.hdf5")
     from sb3_bisim.data import load_dataset
     assert load_dataset(path).metadata["note"] == json.loads(_nested(10))
+
+
+def test_names_from_files_reach_the_terminal_escaped(tmp_path):
+    """An escape sequence in a file (an infos key, an env id) is printed as its escape, never sent to the terminal."""
+    import os
+    import subprocess
+    import sys
+
+    escape = "\x1b]0;owned\x07\x1b[2J"
+    arrays = {**raw_d4rl(), f"infos/x{escape}": __import__("numpy").zeros(12)}
+    path = write_hdf5(tmp_path / "e.hdf5", arrays)
+    info = subprocess.run([sys.executable, "-m", "sb3_bisim", "datasets", "info", str(path)], capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONIOENCODING": "utf-8"})
+    assert info.returncode == 0, info.stderr
+    assert "\x1b" not in info.stdout and "\\x1b]0;owned\\x07" in info.stdout
+    bad = write_hdf5(tmp_path / "b.hdf5", raw_d4rl(), with_metadata({"env_id": f"Hopper{escape}-v5"}))
+    error = subprocess.run([sys.executable, "-m", "sb3_bisim", "train", str(bad), "--steps", "1"], capture_output=True,
+                           text=True, timeout=120, cwd=tmp_path)
+    assert error.returncode == 2 and "\x1b" not in error.stderr and "\x07" not in error.stderr
+    assert len(error.stderr.strip().splitlines()) == 1

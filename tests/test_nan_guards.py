@@ -162,3 +162,67 @@ def test_a_nan_loss_stops_pretraining_and_keeps_the_last_good_checkpoint(tmp_pat
     saved = th.load(checkpoint, weights_only=True)
     assert saved["num_timesteps"] == 5
     assert all(bool(th.isfinite(v).all()) for v in saved["encoder"].values() if v.is_floating_point())
+
+
+def _run_config(path, **kwargs):
+    from sb3_bisim.experiment import TrainConfig
+    return TrainConfig(str(path), env_id="Pendulum-v1", steps=40, td3bc=dict(batch_size=4), eval_freq=-1,
+                       log_interval=5, checkpoint_freq=10, device="cpu", **kwargs)
+
+
+class _PoisonCritic(BaseCallback):
+    def __init__(self, at: int):
+        super().__init__()
+        self.at = at
+
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps == self.at:
+            with th.no_grad():
+                for parameter in self.model.critic.parameters():
+                    parameter.fill_(NAN)
+        return True
+
+
+def test_a_run_that_diverges_keeps_its_last_good_checkpoint_and_writes_no_model(tmp_path):
+    from sb3_bisim.data import save_dataset
+    from sb3_bisim.experiment import read_resume_state, run_train
+    data = save_dataset(small_dataset(), tmp_path / "d.hdf5")
+    with pytest.raises(TrainingDivergedError, match="gradient step 25"):  # the update after the callback at 25
+        run_train(_run_config(data), tmp_path / "run", callback=[_PoisonCritic(25)])
+    assert read_resume_state(tmp_path / "run" / "checkpoint.zip")["num_timesteps"] == 20
+    assert not (tmp_path / "run" / "model.zip").exists() and not (tmp_path / "run" / "result.json").exists()
+
+
+def test_a_nan_encoder_file_is_refused_before_a_run_folder_is_made(tmp_path):
+    from sb3_bisim.data import save_dataset
+    from sb3_bisim.experiment import run_train
+    data = save_dataset(small_dataset(), tmp_path / "d.hdf5")
+    encoder = _encoder_file(tmp_path, _poison("mlp.0.weight"))
+    with pytest.raises(ModelFileError, match="expected finite values"):
+        run_train(_run_config(data, encoder=str(encoder)), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(("field", "value"), [("num_timesteps", -1), ("wall_time_s", NAN), ("resumed_at", "x"),
+                                              ("rng", [1]), ("logger", {"values": 1}), ("evaluated", "yes")])
+def test_a_checkpoint_with_a_bad_resume_field_is_refused_naming_it(tmp_path, field, value):
+    import json
+    import zipfile
+
+    from sb3_bisim.data import save_dataset
+    from sb3_bisim.experiment import RESUME_MEMBER, read_resume_state, run_train
+    data = save_dataset(small_dataset(), tmp_path / "d.hdf5")
+    with pytest.raises(TrainingDivergedError):  # stop at a checkpoint: a divergence after step 20 keeps it
+        run_train(_run_config(data), tmp_path / "run", callback=[_PoisonCritic(25)])
+    checkpoint = tmp_path / "run" / "checkpoint.zip"
+    with zipfile.ZipFile(checkpoint) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    state = json.loads(members[RESUME_MEMBER])
+    state[field] = value
+    members[RESUME_MEMBER] = json.dumps(state).encode()
+    with zipfile.ZipFile(checkpoint, "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, content)
+    with pytest.raises(ModelFileError, match=f"field '{field}'") as error:
+        read_resume_state(checkpoint)
+    assert "\n" not in str(error.value)
