@@ -34,7 +34,7 @@ OUT="$MAIN/benchmarks/results/sweep"
 MUJOCO_VERSION="4.0.1"
 PY="$VENV/bin/python"
 # the commit the workers run: a file in the repository (a new clone has no local tags)
-SWEEP_REF="${SWEEP_REF:-$(cat "$MAIN/benchmarks/results/sweep_ref.txt")}"
+SWEEP_REF="${SWEEP_REF:-$(cat "$MAIN/benchmarks/results/sweep_ref.txt" 2>/dev/null || true)}"
 # every protocol the background sweeps ran or run, in the order the status and the commits list them
 PROTOCOLS="paper12 ablations representations normalized controls horizon recipe authors"
 # the protocols the queues run now: their reports are rebuilt by the commit loop (the others' are final)
@@ -48,7 +48,12 @@ ACTIVE="recipe authors"
 QUEUE_1=("recipe" "authors - - 0" "authors - - 1,2")
 QUEUE_2=("recipe" "authors - - 0" "authors - - 1,2")
 
+need_ref() {  # the workers' commit must be named before a worktree is made or checked out
+  if [ -z "$SWEEP_REF" ]; then echo "no commit for the workers: benchmarks/results/sweep_ref.txt or SWEEP_REF" >&2; exit 2; fi
+}
+
 setup() {
+  need_ref
   mkdir -p "$LOGS"
   if [ ! -x "$PY" ]; then python3 -m venv "$VENV"; fi
   "$PY" -m pip install --quiet torch==2.13.0
@@ -63,6 +68,7 @@ setup() {
 
 worker() {  # worker K: its queue, one sweep after another, from its worktree at $SWEEP_REF
   local k="$1" wt="$WORK/sweep-wt$1" line protocol variants datasets seeds
+  need_ref
   git -C "$wt" checkout --quiet --detach "$SWEEP_REF"
   local -n queue="QUEUE_$k"
   for line in "${queue[@]}"; do
@@ -219,13 +225,16 @@ status() {
 }
 
 estimate() {  # the cost of each queue line's cells left (sweep.py --dry-run: from the finished cells' CPU seconds)
-  local line protocol variants datasets said hours total=0
+  local line protocol variants datasets seeds said hours total=0
   for line in "${QUEUE_2[@]}"; do
-    read -r protocol variants datasets <<<"$line"
+    read -r protocol variants datasets seeds <<<"$line"
+    [ "$variants" = "-" ] && variants=""
+    [ "$datasets" = "-" ] && datasets=""
     said="$(PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" "$MAIN/benchmarks/sweep.py" --protocol "$protocol" \
-      ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} --out "$OUT" --dry-run \
-      --d3rlpy-python "$D3RLPY/bin/python" 2>&1 | sed -n 's/^estimated cost of the \(.*\); .* on 1 worker(s)$/\1/p')"
-    echo "$protocol ${variants:-(all variants)}${datasets:+ on $datasets}: ${said:-no estimate}"
+      ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} ${seeds:+--seeds "$seeds"} --out "$OUT" \
+      --dry-run --d3rlpy-python "$D3RLPY/bin/python" 2>&1 |
+      sed -n 's/^estimated cost of the \(.*\); .* on 1 worker(s)$/\1/p')"
+    echo "$protocol ${variants:-(all variants)}${datasets:+ on $datasets}${seeds:+ seeds $seeds}: ${said:-no estimate}"
     hours="$(sed -n 's/.*: \([0-9.]*\) core-hours.*/\1/p' <<<"$said")"
     total="$(awk -v a="$total" -v b="${hours:-0}" 'BEGIN { print a + b }')"
   done

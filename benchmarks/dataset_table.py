@@ -4,6 +4,9 @@ Usage (from the repository root)::
 
     OMP_NUM_THREADS=1 python benchmarks/dataset_table.py --size 200000 --out benchmarks/results/datasets.md
 
+``--recipe sampled`` tabulates the ids of D4RL's collection recipe (``{env}-{level}-sampled-v5``) instead of the
+mean-action ones (``--recipe mean``, the default); ``--ids`` names datasets one by one.
+
 Per dataset: transitions, episodes, mean episode return, normalised score, the behaviour policy's own
 evaluation score, and D4RL v2's figures for the same name (approximate dataset means, for comparison).
 ``--size`` caps the transitions per dataset to keep the table cheap (medium-expert uses ``2 * size``,
@@ -51,6 +54,8 @@ def _policy_score(meta: dict) -> str:
             text = f"{p['eval_normalized_score']:.1f} @ {p['step'] // 1000}k"
             side = policy_dir() / pathlib.Path(p["file"]).with_suffix(".json")
             exported = json.loads(side.read_text()) if side.is_file() else {}
+            if exported.get("eval_sampled_normalized_score") is not None:  # a sampling actor (format v2)
+                text = f"{exported['eval_sampled_normalized_score']:.1f} sampled, {text} mean action"
             if exported.get("final") is False:
                 text += " (best so far, training goes on)"
             elif exported.get("final") and exported.get("trained_steps"):
@@ -74,7 +79,7 @@ def build_table(size: int, ids: list[str] | None = None) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         for dataset_id in ids or list(DATASETS):
             spec = DATASETS[dataset_id]
-            key = dataset_id.removesuffix("-v5")
+            key = dataset_id.removesuffix("-v5").removesuffix("-sampled")  # D4RL's name, whatever the recipe
             d4rl_n, d4rl_score = D4RL_V2[key]
             if not available(dataset_id):
                 rows.append(f"| {dataset_id} | not yet (behaviour policy still training) | | | | | {d4rl_n} | {d4rl_score} |")
@@ -90,14 +95,16 @@ def build_table(size: int, ids: list[str] | None = None) -> str:
             print(rows[-1], f"({s['transitions'] / elapsed:.0f} transitions/s incl. writing)", flush=True)
             path.unlink()
     header = [
-        "# Generated v5 datasets beside D4RL v2",
+        "# Generated v5 datasets beside D4RL v2" + (" (D4RL's collection recipe: sampled actions)"
+                                                     if ids and all("-sampled-" in i for i in ids) else ""),
         "",
         f"Made by `benchmarks/dataset_table.py --size {size}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
         f" (seed 0) with mujoco {mujoco.__version__} on {cpu_model()}: the bytes, and so the returns, depend on both"
         " (the README's Datasets section). Sizes are capped at `--size` (medium-expert: twice that; medium-replay:"
         " the whole training log up to the medium checkpoint); the full datasets are 1M (medium-expert 2M) transitions.",
         "Normalised score = `100 (R - R_random) / (R_expert - R_random)` with D4RL's reference returns.",
-        "\"Policy eval\" is the behaviour policy's own score at selection (10 deterministic episodes) and the training step.",
+        "\"Policy eval\" is the behaviour policy's own score at selection (10 deterministic episodes) and the training step"
+        " (a sampling actor's: with sampled actions, and with its mean action).",
         "The D4RL v2 columns are approximate figures for the original datasets (transitions; mean normalised return of"
         " the data) quoted for comparison only; they were not recomputed here.",
         "Levels marked \"not yet\" need a behaviour policy that is still training (`python tools/train_behaviour.py"
@@ -114,9 +121,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--size", type=int, default=200_000)
     parser.add_argument("--ids", nargs="*", default=None)
+    parser.add_argument("--recipe", choices=("mean", "sampled"), default="mean",
+                        help="the collection recipe of the ids tabulated (without --ids)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("benchmarks/results/datasets.md"))
     args = parser.parse_args()
-    text = build_table(args.size, args.ids)
+    ids = args.ids or [i for i, spec in DATASETS.items() if spec.recipe == args.recipe]
+    text = build_table(args.size, ids)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(f"wrote {args.out}")

@@ -317,9 +317,12 @@ def test_cli_make_info_list(tmp_path, capsys) -> None:
     assert "transitions:      150" in out and "normalised score" in out and '"seed": 1' in out
     assert main(["datasets", "list"]) == 0
     out = capsys.readouterr().out
-    listed = [line.split()[0] for line in out.splitlines()[1:]]
+    table = out.split("\n\n")[0].splitlines()  # the table, then the recipes' descriptions
+    listed = [line.split()[0] for line in table[1:]]
     assert listed == registry.dataset_ids()
-    assert out.splitlines()[7].split()[3] == "yes"  # hopper-medium-v5: its policy file exists
+    assert table[7].split()[3:5] == ["mean", "yes"]  # hopper-medium-v5: the mean recipe, its policy file exists
+    sampled = next(line for line in table if line.startswith("hopper-expert-sampled-v5")).split()
+    assert sampled[3] == "sampled" and "recipes: mean:" in out
 
 
 @pytest.mark.parametrize("argv, message", [

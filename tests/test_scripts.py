@@ -106,20 +106,19 @@ def test_background_estimate_reads_each_dry_run_and_adds_them_up(tmp_path: Path)
                             text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
-    # the eight queue lines of worker 2, then the sum
-    assert len(lines) == 9 and lines[-1] == "in all: 12 core-hours (cells running now count as left)"
-    assert lines[0] == "normalized simsr_rs_ebs_norm: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
-    assert lines[6] == "controls random_encoder: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
-    assert lines[7] == "horizon (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
-    assert lines[3] == "paper12 (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    # the three queue lines of worker 2, then the sum
+    assert len(lines) == 4 and lines[-1] == "in all: 4.5 core-hours (cells running now count as left)"
+    assert lines[0] == "recipe (all variants): 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    assert lines[1] == "authors (all variants) seeds 0: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
+    assert lines[2] == "authors (all variants) seeds 1,2: 5 cells to run: 1.5 core-hours (from 9 finished cells)"
     # status-file: the same estimate in a markdown file written whole (no temp file left beside it)
     status = tmp_path / "status.md"
     result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "status-file", str(status)],
                             capture_output=True, text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
     text = status.read_text()
-    assert text.startswith("# The background sweeps\n") and "- in all: 12 core-hours" in text
-    assert "- paper12 (all variants): 5 cells to run: 1.5 core-hours" in text and "Cells finished in the last 12" in text
+    assert text.startswith("# The background sweeps\n") and "- in all: 4.5 core-hours" in text
+    assert "- recipe (all variants): 5 cells to run: 1.5 core-hours" in text and "Cells finished in the last 12" in text
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("status.md")] == ["status.md"]
 
 
@@ -161,14 +160,14 @@ def test_background_worker_runs_its_queue_lines_with_their_variants_datasets_and
                             text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
     runs = [line.split(" --out ")[0] for line in calls.read_text().splitlines()]
-    assert runs[0] == "benchmarks/sweep.py --protocol controls --variants random_encoder"
     # "-" stands for the protocol's own variants and datasets
-    assert runs[1] == "benchmarks/sweep.py --protocol horizon --seeds 0"
-    assert runs[2] == "benchmarks/sweep.py --protocol normalized --variants simsr_rs_ebs_norm --datasets walker2d-expert-v5"
-    assert runs[3] == "benchmarks/sweep.py --protocol paper12 --variants simsr_rs_ebs,td3bc"
-    assert runs[4:7] == ["benchmarks/sweep.py --protocol horizon", "benchmarks/sweep.py --protocol ablations --seeds 0",
-                         "benchmarks/sweep.py --protocol paper12"]
-    assert "=== " in result.stdout and "horizon" in result.stdout and "seeds 0" in result.stdout
+    assert runs == ["benchmarks/sweep.py --protocol recipe", "benchmarks/sweep.py --protocol authors --seeds 0",
+                    "benchmarks/sweep.py --protocol authors --seeds 1,2"]
+    assert "=== " in result.stdout and "authors" in result.stdout and "seeds 0" in result.stdout
+    # from the commit benchmarks/results/sweep_ref.txt names, not main's HEAD
+    ref = (ROOT / "benchmarks" / "results" / "sweep_ref.txt").read_text().strip()
+    assert subprocess.run(["git", "-C", str(tmp_path / "sweep-wt1"), "rev-parse", "HEAD"], capture_output=True,
+                          text=True, check=True).stdout.strip() == ref
 
 
 def test_background_commit_holds_exactly_the_cells_its_report_counts(tmp_path: Path) -> None:
@@ -177,7 +176,7 @@ def test_background_commit_holds_exactly_the_cells_its_report_counts(tmp_path: P
     repo = tmp_path / "main"
     (repo / "benchmarks").mkdir(parents=True)
     (repo / "benchmarks" / "background.sh").write_text((ROOT / "benchmarks" / "background.sh").read_text())
-    cells = repo / "benchmarks" / "results" / "sweep" / "paper12" / "hopper-medium-v5" / "td3bc"
+    cells = repo / "benchmarks" / "results" / "sweep" / "recipe" / "hopper-medium-sampled-v5" / "td3bc"
     cells.mkdir(parents=True)
     (cells / "seed0.json").write_text("{}\n")
     late = tmp_path / "late"
@@ -207,6 +206,6 @@ def test_background_commit_holds_exactly_the_cells_its_report_counts(tmp_path: P
 
     tree = subprocess.run(["git", "-C", str(repo), "ls-tree", "-r", "--name-only", "HEAD"], capture_output=True,
                           text=True, check=True).stdout.split()
-    held = sorted("./" + p.split("sweep/paper12/")[1] for p in tree if "sweep/paper12/" in p)
-    assert held == ["./hopper-medium-v5/td3bc/seed0.json", "./hopper-medium-v5/td3bc/seed1.json"]
-    assert committed("benchmarks/results/paper12/report.md").split() == held
+    held = sorted("./" + p.split("sweep/recipe/")[1] for p in tree if "sweep/recipe/" in p)
+    assert held == ["./hopper-medium-sampled-v5/td3bc/seed0.json", "./hopper-medium-sampled-v5/td3bc/seed1.json"]
+    assert committed("benchmarks/results/recipe/report.md").split() == held
