@@ -391,6 +391,23 @@ class BisimEncoder(BaseFeaturesExtractor):
         # a frozen encoder ignores SB3's set_training_mode(True): nothing in it may change during TD3BC
         return super().train(mode and not self.frozen)
 
+    def apply(self, fn: Any) -> BisimEncoder:  # type: ignore[override]
+        """``nn.Module.apply``, except that an encoder built from a file keeps its weights.
+
+        SB3's ``ActorCriticPolicy(ortho_init=True)``, the default of PPO and A2C, re-draws every Linear and Conv2d
+        layer of the features extractor through ``apply`` (orthogonal weights, zero biases), which would throw the
+        pretrained weights away, frozen or not. ``fn`` still runs on every module; the weights and buffers are then
+        those of the file again.
+
+        :param fn: the function of ``nn.Module.apply``
+        """
+        if getattr(self, "pretrained_path", None) is None:
+            return super().apply(fn)
+        kept = {key: value.detach().clone() for key, value in self.state_dict().items()}
+        super().apply(fn)
+        self.load_state_dict(kept)
+        return self
+
     def make_target(self) -> BisimEncoder:
         """A frozen copy holding the pretraining's EMA target weights, or this encoder's own weights when unknown;
         without feature normalisation (the target is the pretraining's, on raw features)."""
