@@ -15,7 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from sb3_bisim.bisim.objective import REPRESENTATION_OBJECTIVES, BisimObjective
 from sb3_bisim.bisim.pretrain import BisimPretrainer
 from sb3_bisim.data.dataset import OfflineDataset, normalized_score, reference_scores
-from sb3_bisim.extractors import BisimEncoder
+from sb3_bisim.extractors import BaseEncoder, BisimEncoder
 from sb3_bisim.metrics import effective_dimension, effective_dimension_eig
 
 
@@ -130,7 +130,7 @@ class _RawFeatures(th.nn.Module):
 
 def _representation(encoder: th.nn.Module) -> th.nn.Module:
     """The module whose output the diagnostics measure: phi itself for a feature-normalised ``BisimEncoder``."""
-    if isinstance(encoder, BisimEncoder) and encoder.feature_normalizer is not None:
+    if isinstance(encoder, BaseEncoder) and encoder.feature_normalizer is not None:
         return _RawFeatures(encoder)
     return encoder
 
@@ -291,7 +291,7 @@ class BisimResidualCallback(_PeriodicDiagnostic):
             target = self.model.target_encoder if self.model.target_encoder is not None else encoder
             objective = self.objective or self.model.objective
         else:
-            if not isinstance(encoder, BisimEncoder):
+            if not isinstance(encoder, BaseEncoder):
                 raise TypeError(f"BisimResidualCallback: the model's features extractor is a {type(encoder).__name__}, "
                                 "not a BisimEncoder: there is no bisimulation representation to measure. Pass "
                                 "policy_kwargs=dict(features_extractor_class=BisimEncoder, ...)")

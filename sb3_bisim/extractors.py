@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -153,7 +153,248 @@ def _feature_stat(values: Any, features_dim: int, key: str) -> list[float] | Non
     return stat
 
 
-class BisimEncoder(BaseFeaturesExtractor):
+class BaseEncoder(BaseFeaturesExtractor):
+    """What the package's encoders share, for states and images alike: one file format, freezing, the pretraining's
+    EMA target and feature normalisation, as an SB3 features extractor.
+
+    A subclass builds its layers in its constructor (after calling this one) and defines :meth:`raw_features`
+    (phi), :meth:`architecture_kwargs` (the constructor arguments that rebuild its layers), :meth:`space_of` (the
+    observation space a file's ``observation_shape`` stands for), ``file_format`` and ``file_version``.
+    ``forward`` is phi, normalised per feature when :meth:`set_feature_normalization` set statistics.
+
+    :param observation_space: the observation space
+    :param features_dim: the number of features
+    :param pretrained: the file the weights come from, when there is one (the subclass loads it)
+    """
+
+    #: the ``format`` field of this class's files, and its version
+    file_format: ClassVar[str] = ""
+    file_version: ClassVar[int] = 1
+    #: whether :meth:`set_feature_normalization` applies; a class without says why in ``feature_normalization_refusal``
+    supports_feature_normalization: ClassVar[bool] = True
+    feature_normalization_refusal: ClassVar[str] = ""
+
+    def __init__(self, observation_space: spaces.Space, features_dim: int, pretrained: str | os.PathLike | None = None):
+        super().__init__(observation_space, features_dim=features_dim)
+        self.config: dict[str, Any] = {}
+        #: ``(z - feature_mean) / feature_std`` after the last layer, or None (see :meth:`set_feature_normalization`)
+        self.feature_normalizer: ObservationNormalizer | None = None
+        #: free-form facts about how the weights were made (objective, expectile, steps, reward statistics...)
+        self.metadata: dict[str, Any] = {}
+        #: the pretraining's EMA target weights when known (a plain dict, not a submodule: never in ``state_dict``)
+        self.target_state_dict: dict[str, th.Tensor] | None = None
+        self.pretrained_path = None if pretrained is None else os.fspath(pretrained)
+        self.frozen = False
+        self._frozen_weights: list[tuple[str, str]] = []
+        self._weights_from_file = False
+
+    def raw_features(self, observations: th.Tensor) -> th.Tensor:
+        """phi(s), before any feature normalisation."""
+        raise NotImplementedError
+
+    def architecture_kwargs(self) -> dict[str, Any]:
+        """Constructor arguments that rebuild this encoder's layers and normalisation (not its weights)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def space_of(shape: Sequence[int]) -> spaces.Box:
+        """The observation space a file's ``observation_shape`` stands for."""
+        raise NotImplementedError
+
+    def _load_payload(self, payload: dict[str, Any], frozen: bool) -> None:
+        """Take the weights, EMA target and metadata of a :func:`read_encoder_file` payload; freeze if asked."""
+        try:
+            self.load_state_dict(payload["state_dict"])
+            target = payload.get("target_state_dict")
+            if target is not None:
+                # check the target's shapes now, so that a bad file fails here and not in a callback later
+                th.nn.Module.load_state_dict(self._copy_module(feature_normalization=False), target)
+                self.target_state_dict = {k: v.clone() for k, v in target.items()}
+        except RuntimeError as error:
+            raise ModelFileError(f"{self.pretrained_path}: key 'state_dict': weights do not fit the saved config: "
+                                 f"{error}") from error
+        self.metadata = dict(payload.get("metadata") or {})
+        self._weights_from_file = True
+        if frozen:
+            self.freeze()
+
+    def _copy_module(self, feature_normalization: bool = True) -> BaseEncoder:
+        """A new, trainable encoder with the same config and weights (and no ``target_state_dict``); without the
+        feature normalisation when ``feature_normalization`` is False."""
+        kwargs = self.architecture_kwargs()
+        state = self.state_dict()
+        if not feature_normalization and self.supports_feature_normalization:
+            kwargs.update(feature_mean=None, feature_std=None)
+            state = {k: v for k, v in state.items() if not k.startswith("feature_normalizer.")}
+        with th.random.fork_rng(devices=[]):  # the initial weights are overwritten: leave the caller's RNG alone
+            clone = type(self)(self.space_of(self.config["observation_shape"]), **kwargs)
+        clone.load_state_dict(state)
+        clone.metadata = dict(self.metadata)
+        return clone.to(self._device())
+
+    def _device(self) -> th.device:
+        """Where the encoder's tensors are."""
+        return next(iter(self.state_dict().values())).device
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        features = self.raw_features(observations)
+        return features if self.feature_normalizer is None else self.feature_normalizer(features)
+
+    def set_feature_normalization(self, mean: Sequence[float] | np.ndarray | None,
+                                  std: Sequence[float] | np.ndarray | None = None) -> BaseEncoder:
+        """Normalise the features the encoder outputs: ``(phi(s) - mean) / std`` per feature (None: no normalisation).
+
+        The statistics are buffers (saved in ``state_dict`` and, by :meth:`save`, in the file's config); the
+        weights are untouched. TD3+BC normalises raw states with the dataset's mean and std;
+        ``TD3BC(normalize_features=True)`` does the same to a frozen encoder's features (see
+        :meth:`feature_statistics`).
+
+        :param mean: per-feature mean, of length ``features_dim``, or None to remove the normalisation
+        :param std: per-feature std (> 0 everywhere: add an eps for features that never vary)
+        :return: this encoder
+        """
+        if not self.supports_feature_normalization:
+            if mean is not None:
+                raise ValueError(f"{type(self).__name__}: feature normalisation is for state encoders; "
+                                 f"{self.feature_normalization_refusal}")
+            return self
+        if mean is None:
+            self.feature_normalizer = None
+            self.config.update(feature_mean=None, feature_std=None)
+            return self
+        if std is None:
+            raise ValueError(f"{type(self).__name__}.set_feature_normalization: expected a std with the mean")
+        device = self._device()
+        try:
+            normalizer = ObservationNormalizer(self.features_dim, mean, std)
+        except ValueError as error:
+            message = str(error).replace("observation ", "")
+            raise ValueError(f"{type(self).__name__} feature normalisation: {message}") from None
+        self.feature_normalizer = normalizer.to(device)
+        self.config.update(feature_mean=normalizer.mean.tolist(), feature_std=normalizer.std.tolist())
+        return self
+
+    def feature_statistics(self, observations: np.ndarray | th.Tensor, eps: float = 1e-3,
+                           batch_size: int = 65_536) -> tuple[np.ndarray, np.ndarray]:
+        """The per-feature mean and std (plus ``eps``) of :meth:`raw_features` over ``observations`` (a dataset's
+        states), in float64 and returned as float32, for :meth:`set_feature_normalization`."""
+        if eps <= 0:
+            raise ValueError(f"{type(self).__name__}.feature_statistics: expected eps > 0, got {eps}")
+        device = self._device()
+        total = th.zeros(self.features_dim, dtype=th.float64, device=device)
+        squares = th.zeros_like(total)
+        n = len(observations)
+        if n == 0:
+            raise ValueError(f"{type(self).__name__}.feature_statistics: expected at least one observation, got none")
+        with th.no_grad():
+            for start in range(0, n, batch_size):
+                chunk = th.as_tensor(observations[start:start + batch_size], dtype=th.float32, device=device)
+                features = self.raw_features(chunk).double()
+                total += features.sum(0)
+                squares += features.square().sum(0)
+        mean = total / n
+        std = (squares / n - mean.square()).clamp_min(0.0).sqrt() + eps
+        return mean.float().cpu().numpy(), std.float().cpu().numpy()
+
+    def freeze(self) -> BaseEncoder:
+        """Stop all learning: the weights take no gradients, and the module stays in eval mode whatever ``train()`` says.
+
+        The weights become buffers (same ``state_dict`` keys), so ``parameters()`` is empty: SB3's TD3 Polyak-averages
+        every critic parameter into its target, and ``(1 - tau) w + tau w`` is not bit-exactly ``w`` in float32, which
+        would make the target extractors drift away from the pretrained weights by a few ulps.
+        """
+        self.requires_grad_(False)
+        for module_name, module in self.named_modules():
+            for name, param in list(module._parameters.items()):
+                if param is not None:
+                    del module._parameters[name]
+                    module.register_buffer(name, param.detach())
+                    self._frozen_weights.append((module_name, name))
+        self.frozen = True
+        return self.train(False)
+
+    def unfreeze(self) -> BaseEncoder:
+        """Undo :meth:`freeze`: the weights become trainable parameters again (for fine-tuning)."""
+        for module_name, name in self._frozen_weights:
+            module = self.get_submodule(module_name)
+            module.register_parameter(name, th.nn.Parameter(module._buffers.pop(name).clone()))
+        self._frozen_weights = []
+        self.frozen = False
+        return self.train(True)
+
+    def train(self, mode: bool = True) -> BaseEncoder:
+        # a frozen encoder ignores SB3's set_training_mode(True): nothing in it may change during TD3BC
+        return super().train(mode and not self.frozen)
+
+    def apply(self, fn: Any) -> BaseEncoder:  # type: ignore[override]
+        """``nn.Module.apply``, except that an encoder whose weights came from a file keeps them.
+
+        SB3's ``ActorCriticPolicy(ortho_init=True)``, the default of PPO and A2C, re-draws every Linear and Conv2d
+        layer of the features extractor through ``apply`` (orthogonal weights, zero biases), which would throw the
+        pretrained weights away, frozen or not. ``fn`` still runs on every module; the weights and buffers are then
+        those of the file again.
+
+        :param fn: the function of ``nn.Module.apply``
+        """
+        if not getattr(self, "_weights_from_file", False):
+            return super().apply(fn)
+        kept = {key: value.detach().clone() for key, value in self.state_dict().items()}
+        super().apply(fn)
+        self.load_state_dict(kept)
+        return self
+
+    def make_target(self) -> BaseEncoder:
+        """A frozen copy holding the pretraining's EMA target weights, or this encoder's own weights when unknown;
+        without feature normalisation (the target is the pretraining's, on raw features)."""
+        target = self._copy_module(feature_normalization=False)
+        if self.target_state_dict is not None:
+            target.load_state_dict(self.target_state_dict)
+        return target.freeze()
+
+    def save(self, path: str | os.PathLike, overwrite: bool = False,
+             target_encoder: th.nn.Module | None = None, metadata: dict[str, Any] | None = None) -> None:
+        """Write the encoder to one torch file: its config (normalisation statistics included), weights and metadata.
+
+        The file is written to a temporary name in the same folder and renamed, so an interrupted save leaves the
+        old file or the new one, never half a file.
+
+        :param path: the file to write (``.pt`` by convention)
+        :param overwrite: replace an existing file; without it an existing file raises ``FileExistsError``
+        :param target_encoder: the EMA target encoder of the pretraining, saved beside the weights (used by
+            ``BisimResidualCallback``); defaults to ``self.target_state_dict`` when known
+        :param metadata: extra metadata (plain values only), merged over ``self.metadata``
+        """
+        path = os.fspath(path)
+        if os.path.exists(path) and not overwrite:
+            raise FileExistsError(f"{path}: exists; pass overwrite=True to replace it")
+        target = self.target_state_dict if target_encoder is None else target_encoder.state_dict()
+        payload = {
+            "format": self.file_format,
+            "version": self.file_version,
+            "config": self.config,
+            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
+            "target_state_dict": None if target is None else {k: v.detach().cpu().clone() for k, v in target.items()},
+            "metadata": {**self.metadata, **(metadata or {})},
+        }
+        atomic_torch_save(payload, path)
+
+    @classmethod
+    def read_file(cls, path: str | os.PathLike) -> dict[str, Any]:
+        """Read and check a file of this encoder class (:func:`read_encoder_file` with its format)."""
+        return read_encoder_file(path, cls.file_format, cls.__name__)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, frozen: bool = True) -> BaseEncoder:
+        """Rebuild the encoder saved at ``path`` (its observation space comes from the file).
+
+        :param path: a file written by :meth:`save`
+        :param frozen: freeze the loaded weights
+        """
+        shape = tuple(int(d) for d in cls.read_file(path)["config"].get("observation_shape", ()))
+        return cls(cls.space_of(shape), pretrained=path, frozen=frozen)
+
+
+class BisimEncoder(BaseEncoder):
     """The state encoder phi of Zang et al. (NeurIPS 2023), pretrained with a bisimulation objective, as an SB3 extractor.
 
     Paper: "Understanding and Addressing the Pitfalls of Bisimulation-based Representations in Offline RL",
@@ -188,6 +429,9 @@ class BisimEncoder(BaseFeaturesExtractor):
     :param feature_std: per-feature std (plus eps) to divide the centred features by
     """
 
+    file_format: ClassVar[str] = _ENCODER_FORMAT
+    file_version: ClassVar[int] = _ENCODER_FORMAT_VERSION
+
     def __init__(
         self,
         observation_space: spaces.Box,
@@ -204,7 +448,7 @@ class BisimEncoder(BaseFeaturesExtractor):
     ):
         payload = None
         if pretrained is not None:
-            payload = read_encoder_file(pretrained)
+            payload = self.read_file(pretrained)
             config = payload["config"]
             activation_fn = _activation_class(config.get("activation_fn"), os.fspath(pretrained))
             try:
@@ -224,7 +468,7 @@ class BisimEncoder(BaseFeaturesExtractor):
         if not net_arch or net_arch[-1] != features_dim:
             raise ValueError(f"BisimEncoder: net_arch[-1] is the number of features, expected it to equal "
                              f"features_dim={features_dim}, got net_arch={net_arch}")
-        super().__init__(observation_space, features_dim=features_dim)
+        super().__init__(observation_space, features_dim, pretrained)
         obs_dim = int(np.prod(observation_space.shape))
         self.normalizer = ObservationNormalizer(obs_dim, obs_mean, obs_std)
         layers: list[th.nn.Module] = []
@@ -247,37 +491,13 @@ class BisimEncoder(BaseFeaturesExtractor):
             feature_mean=None,
             feature_std=None,
         )
-        #: ``(z - feature_mean) / feature_std`` after the last layer, or None (see :meth:`set_feature_normalization`)
-        self.feature_normalizer: ObservationNormalizer | None = None
         if (feature_mean is None) != (feature_std is None):
             raise ValueError("BisimEncoder: feature_mean and feature_std go together: expected both or neither")
         if feature_mean is not None:
             self.set_feature_normalization(feature_mean, feature_std)
-        #: free-form facts about how the weights were made (objective, expectile, steps, reward statistics...)
-        self.metadata: dict[str, Any] = {}
-        #: the pretraining's EMA target weights when known (a plain dict, not a submodule: never in ``state_dict``)
-        self.target_state_dict: dict[str, th.Tensor] | None = None
-        self.pretrained_path = None if pretrained is None else os.fspath(pretrained)
-        self.frozen = False
-        self._frozen_weights: list[tuple[str, str]] = []
         if payload is not None:
             self._load_payload(payload, frozen)
 
-    def _load_payload(self, payload: dict[str, Any], frozen: bool) -> None:
-        """Take the weights, EMA target and metadata of a :func:`read_encoder_file` payload; freeze if asked."""
-        try:
-            self.load_state_dict(payload["state_dict"])
-            target = payload.get("target_state_dict")
-            if target is not None:
-                # check the target's shapes now, so that a bad file fails here and not in a callback later
-                th.nn.Module.load_state_dict(self._copy_module(feature_normalization=False), target)
-                self.target_state_dict = {k: v.clone() for k, v in target.items()}
-        except RuntimeError as error:
-            raise ModelFileError(f"{self.pretrained_path}: key 'state_dict': weights do not fit the saved config: "
-                                 f"{error}") from error
-        self.metadata = dict(payload.get("metadata") or {})
-        if frozen:
-            self.freeze()
 
     def architecture_kwargs(self) -> dict[str, Any]:
         """Constructor arguments that rebuild this encoder's layers and normalisation (not its weights)."""
@@ -287,168 +507,12 @@ class BisimEncoder(BaseFeaturesExtractor):
                     obs_std=config["obs_std"], output_activation=config["output_activation"],
                     feature_mean=config["feature_mean"], feature_std=config["feature_std"])
 
-    def _copy_module(self, feature_normalization: bool = True) -> BisimEncoder:
-        """A new, trainable encoder with the same config and weights (and no ``target_state_dict``); without the
-        feature normalisation when ``feature_normalization`` is False."""
-        kwargs = self.architecture_kwargs()
-        state = self.state_dict()
-        if not feature_normalization:
-            kwargs.update(feature_mean=None, feature_std=None)
-            state = {k: v for k, v in state.items() if not k.startswith("feature_normalizer.")}
-        with th.random.fork_rng(devices=[]):  # the initial weights are overwritten: leave the caller's RNG alone
-            space = spaces.Box(-np.inf, np.inf, shape=tuple(self.config["observation_shape"]), dtype=np.float32)
-            clone = type(self)(space, **kwargs)
-        clone.load_state_dict(state)
-        clone.metadata = dict(self.metadata)
-        return clone.to(self.normalizer.mean.device)
-
     def raw_features(self, observations: th.Tensor) -> th.Tensor:
         """phi(s), the representation the pretraining learnt: the last layer's output, before any feature
         normalisation (the bisimulation distances and the diagnostics are about these)."""
         return self.mlp(self.normalizer(observations.flatten(1).float()))
 
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        features = self.raw_features(observations)
-        return features if self.feature_normalizer is None else self.feature_normalizer(features)
-
-    def set_feature_normalization(self, mean: Sequence[float] | np.ndarray | None,
-                                  std: Sequence[float] | np.ndarray | None = None) -> BisimEncoder:
-        """Normalise the features the encoder outputs: ``(phi(s) - mean) / std`` per feature (None: no normalisation).
-
-        The statistics are buffers (saved in ``state_dict`` and, by :meth:`save`, in the file's config); the
-        weights are untouched. TD3+BC normalises raw states with the dataset's mean and std;
-        ``TD3BC(normalize_features=True)`` does the same to a frozen encoder's features (see
-        :meth:`feature_statistics`).
-
-        :param mean: per-feature mean, of length ``features_dim``, or None to remove the normalisation
-        :param std: per-feature std (> 0 everywhere: add an eps for features that never vary)
-        :return: this encoder
-        """
-        if mean is None:
-            self.feature_normalizer = None
-            self.config.update(feature_mean=None, feature_std=None)
-            return self
-        if std is None:
-            raise ValueError("BisimEncoder.set_feature_normalization: expected a std with the mean")
-        device = self.normalizer.mean.device
-        try:
-            normalizer = ObservationNormalizer(self.features_dim, mean, std)
-        except ValueError as error:
-            raise ValueError(f"BisimEncoder feature normalisation: {str(error).replace('observation ', '')}") from None
-        self.feature_normalizer = normalizer.to(device)
-        self.config.update(feature_mean=normalizer.mean.tolist(), feature_std=normalizer.std.tolist())
-        return self
-
-    def feature_statistics(self, observations: np.ndarray | th.Tensor, eps: float = 1e-3,
-                           batch_size: int = 65_536) -> tuple[np.ndarray, np.ndarray]:
-        """The per-feature mean and std (plus ``eps``) of :meth:`raw_features` over ``observations`` (a dataset's
-        states), in float64 and returned as float32, for :meth:`set_feature_normalization`."""
-        if eps <= 0:
-            raise ValueError(f"BisimEncoder.feature_statistics: expected eps > 0, got {eps}")
-        device = self.normalizer.mean.device
-        total = th.zeros(self.features_dim, dtype=th.float64, device=device)
-        squares = th.zeros_like(total)
-        n = len(observations)
-        if n == 0:
-            raise ValueError("BisimEncoder.feature_statistics: expected at least one observation, got none")
-        with th.no_grad():
-            for start in range(0, n, batch_size):
-                chunk = th.as_tensor(observations[start:start + batch_size], dtype=th.float32, device=device)
-                features = self.raw_features(chunk).double()
-                total += features.sum(0)
-                squares += features.square().sum(0)
-        mean = total / n
-        std = (squares / n - mean.square()).clamp_min(0.0).sqrt() + eps
-        return mean.float().cpu().numpy(), std.float().cpu().numpy()
-
-    def freeze(self) -> BisimEncoder:
-        """Stop all learning: the weights take no gradients, and the module stays in eval mode whatever ``train()`` says.
-
-        The weights become buffers (same ``state_dict`` keys), so ``parameters()`` is empty: SB3's TD3 Polyak-averages
-        every critic parameter into its target, and ``(1 - tau) w + tau w`` is not bit-exactly ``w`` in float32, which
-        would make the target extractors drift away from the pretrained weights by a few ulps.
-        """
-        self.requires_grad_(False)
-        for module_name, module in self.named_modules():
-            for name, param in list(module._parameters.items()):
-                if param is not None:
-                    del module._parameters[name]
-                    module.register_buffer(name, param.detach())
-                    self._frozen_weights.append((module_name, name))
-        self.frozen = True
-        return self.train(False)
-
-    def unfreeze(self) -> BisimEncoder:
-        """Undo :meth:`freeze`: the weights become trainable parameters again (for fine-tuning)."""
-        for module_name, name in self._frozen_weights:
-            module = self.get_submodule(module_name)
-            module.register_parameter(name, th.nn.Parameter(module._buffers.pop(name).clone()))
-        self._frozen_weights = []
-        self.frozen = False
-        return self.train(True)
-
-    def train(self, mode: bool = True) -> BisimEncoder:
-        # a frozen encoder ignores SB3's set_training_mode(True): nothing in it may change during TD3BC
-        return super().train(mode and not self.frozen)
-
-    def apply(self, fn: Any) -> BisimEncoder:  # type: ignore[override]
-        """``nn.Module.apply``, except that an encoder built from a file keeps its weights.
-
-        SB3's ``ActorCriticPolicy(ortho_init=True)``, the default of PPO and A2C, re-draws every Linear and Conv2d
-        layer of the features extractor through ``apply`` (orthogonal weights, zero biases), which would throw the
-        pretrained weights away, frozen or not. ``fn`` still runs on every module; the weights and buffers are then
-        those of the file again.
-
-        :param fn: the function of ``nn.Module.apply``
-        """
-        if getattr(self, "pretrained_path", None) is None:
-            return super().apply(fn)
-        kept = {key: value.detach().clone() for key, value in self.state_dict().items()}
-        super().apply(fn)
-        self.load_state_dict(kept)
-        return self
-
-    def make_target(self) -> BisimEncoder:
-        """A frozen copy holding the pretraining's EMA target weights, or this encoder's own weights when unknown;
-        without feature normalisation (the target is the pretraining's, on raw features)."""
-        target = self._copy_module(feature_normalization=False)
-        if self.target_state_dict is not None:
-            target.load_state_dict(self.target_state_dict)
-        return target.freeze()
-
-    def save(self, path: str | os.PathLike, overwrite: bool = False,
-             target_encoder: th.nn.Module | None = None, metadata: dict[str, Any] | None = None) -> None:
-        """Write the encoder to one torch file: its config (normalisation statistics included), weights and metadata.
-
-        The file is written to a temporary name in the same folder and renamed, so an interrupted save leaves the
-        old file or the new one, never half a file.
-
-        :param path: the file to write (``.pt`` by convention)
-        :param overwrite: replace an existing file; without it an existing file raises ``FileExistsError``
-        :param target_encoder: the EMA target encoder of the pretraining, saved beside the weights (used by
-            ``BisimResidualCallback``); defaults to ``self.target_state_dict`` when known
-        :param metadata: extra metadata (plain values only), merged over ``self.metadata``
-        """
-        path = os.fspath(path)
-        if os.path.exists(path) and not overwrite:
-            raise FileExistsError(f"{path}: exists; pass overwrite=True to replace it")
-        target = self.target_state_dict if target_encoder is None else target_encoder.state_dict()
-        payload = {
-            "format": _ENCODER_FORMAT,
-            "version": _ENCODER_FORMAT_VERSION,
-            "config": self.config,
-            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
-            "target_state_dict": None if target is None else {k: v.detach().cpu().clone() for k, v in target.items()},
-            "metadata": {**self.metadata, **(metadata or {})},
-        }
-        atomic_torch_save(payload, path)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike, frozen: bool = True) -> BisimEncoder:
-        """Rebuild the encoder saved at ``path`` (its observation space comes from the file).
-
-        :param path: a file written by :meth:`save`
-        :param frozen: freeze the loaded weights
-        """
-        shape = tuple(int(d) for d in read_encoder_file(path)["config"].get("observation_shape", ()))
-        return cls(spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32), pretrained=path, frozen=frozen)
+    @staticmethod
+    def space_of(shape: Sequence[int]) -> spaces.Box:
+        """The observation space a file's ``observation_shape`` stands for: unbounded float32 states."""
+        return spaces.Box(-np.inf, np.inf, shape=tuple(int(d) for d in shape), dtype=np.float32)

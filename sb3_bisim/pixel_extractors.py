@@ -8,9 +8,10 @@ extractors (actor, critic and their targets) and again after ``load``.
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -19,14 +20,13 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_bisim.errors import ModelFileError
-from sb3_bisim.extractors import BisimEncoder, read_encoder_file
-from sb3_bisim.utils import atomic_torch_save
+from sb3_bisim.extractors import BaseEncoder, BisimEncoder
 
 #: the value of ``format`` in a file written by ``PixelBisimEncoder.save``
 _PIXEL_ENCODER_FORMAT = "sb3_bisim.PixelBisimEncoder"
 _PIXEL_ENCODER_FORMAT_VERSION = 1
 
-__all__ = ["PixelBisimEncoder", "conv_output_shape", "random_shift"]
+__all__ = ["PixelBisimEncoder", "conv_output_shape", "make_encoder", "random_shift"]
 
 
 def random_shift(images: th.Tensor, pad: int = 4, generator: th.Generator | None = None) -> th.Tensor:
@@ -73,11 +73,7 @@ def _orthogonal_init(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
-def _read_pixel_encoder_file(path: str | os.PathLike) -> dict[str, Any]:
-    return read_encoder_file(path, _PIXEL_ENCODER_FORMAT, "PixelBisimEncoder")
-
-
-class PixelBisimEncoder(BisimEncoder):
+class PixelBisimEncoder(BaseEncoder):
     """DrQ-v2's image encoder (V-D4RL's DrQ+BC) with a features head, as an SB3 features extractor.
 
     Layers: ``obs / 255 - 0.5``; ``n_layers`` convolutions 3x3 with ``n_filters`` channels, strides 2, 1, 1, 1, no
@@ -99,11 +95,16 @@ class PixelBisimEncoder(BisimEncoder):
     :param detach_convnet: no gradient through the convolutions
     """
 
+    file_format: ClassVar[str] = _PIXEL_ENCODER_FORMAT
+    file_version: ClassVar[int] = _PIXEL_ENCODER_FORMAT_VERSION
+    supports_feature_normalization: ClassVar[bool] = False
+    feature_normalization_refusal: ClassVar[str] = "the trunk's LayerNorm normalises the image features"
+
     def __init__(self, observation_space: spaces.Box, features_dim: int = 256, n_filters: int = 32, n_layers: int = 4,
                  pretrained: str | os.PathLike | None = None, frozen: bool = True, detach_convnet: bool = False):
         payload = None
         if pretrained is not None:
-            payload = _read_pixel_encoder_file(pretrained)
+            payload = self.read_file(pretrained)
             config = payload["config"]
             try:
                 saved_shape = tuple(int(d) for d in config["observation_shape"])
@@ -116,9 +117,7 @@ class PixelBisimEncoder(BisimEncoder):
         if len(observation_space.shape) != 3:
             raise ValueError(f"PixelBisimEncoder: expected an image observation space (C, H, W), got shape "
                              f"{observation_space.shape}")
-        # BisimEncoder's own __init__ builds a state MLP: only the SB3 base class is initialised here
-        nn.Module.__init__(self)
-        self._observation_space, self._features_dim = observation_space, int(features_dim)
+        super().__init__(observation_space, int(features_dim), pretrained)
         channels = int(observation_space.shape[0])
         layers: list[nn.Module] = []
         for i in range(int(n_layers)):
@@ -128,15 +127,8 @@ class PixelBisimEncoder(BisimEncoder):
         self.head = nn.Sequential(nn.Linear(self.repr_dim, features_dim), nn.LayerNorm(features_dim), nn.Tanh())
         self.apply(_orthogonal_init)
         self.detach_convnet = bool(detach_convnet)
-        self.config: dict[str, Any] = dict(observation_shape=[int(d) for d in observation_space.shape],
-                                           features_dim=int(features_dim), n_filters=int(n_filters),
-                                           n_layers=int(n_layers))
-        self.metadata: dict[str, Any] = {}
-        self.target_state_dict: dict[str, th.Tensor] | None = None
-        self.feature_normalizer = None  # never: the trunk's LayerNorm normalises the features
-        self.pretrained_path = None if pretrained is None else os.fspath(pretrained)
-        self.frozen = False
-        self._frozen_weights: list[tuple[str, str]] = []
+        self.config = dict(observation_shape=[int(d) for d in observation_space.shape], features_dim=int(features_dim),
+                           n_filters=int(n_filters), n_layers=int(n_layers))
         if payload is not None:
             self._load_payload(payload, frozen)
 
@@ -145,52 +137,44 @@ class PixelBisimEncoder(BisimEncoder):
         return dict(features_dim=self.config["features_dim"], n_filters=self.config["n_filters"],
                     n_layers=self.config["n_layers"], detach_convnet=self.detach_convnet)
 
-    def _copy_module(self, feature_normalization: bool = True) -> PixelBisimEncoder:
-        with th.random.fork_rng(devices=[]):  # the initial weights are overwritten: leave the caller's RNG alone
-            space = spaces.Box(0, 255, shape=tuple(self.config["observation_shape"]), dtype=np.uint8)
-            clone = type(self)(space, **self.architecture_kwargs())
-        clone.load_state_dict(self.state_dict())
-        clone.metadata = dict(self.metadata)
-        return clone.to(next(iter(self.state_dict().values())).device)
+    @staticmethod
+    def space_of(shape: Sequence[int]) -> spaces.Box:
+        """The observation space a file's ``observation_shape`` stands for: uint8 frame stacks."""
+        return spaces.Box(0, 255, shape=tuple(int(d) for d in shape), dtype=np.uint8)
 
     def conv_features(self, observations: th.Tensor) -> th.Tensor:
         """The flattened convolution output ``(B, repr_dim)`` of uint8 (or 0-255 float) frame stacks."""
         return self.convnet(observations.float() / 255.0 - 0.5)
 
     def raw_features(self, observations: th.Tensor) -> th.Tensor:
-        # forward is BisimEncoder's: these features (feature_normalizer is always None here)
+        # forward is the base's: these features (feature_normalizer is always None here)
         hidden = self.conv_features(observations)
         return self.head(hidden.detach() if self.detach_convnet else hidden)
 
-    def set_feature_normalization(self, mean: Any, std: Any = None) -> PixelBisimEncoder:
-        """Not for image encoders: the trunk's ``LayerNorm`` already normalises the features (None is accepted)."""
-        if mean is not None:
-            raise ValueError("PixelBisimEncoder: feature normalisation is for state encoders; the trunk's LayerNorm "
-                             "normalises the image features")
-        return self
 
-    def save(self, path: str | os.PathLike, overwrite: bool = False, target_encoder: nn.Module | None = None,
-             metadata: dict[str, Any] | None = None) -> None:
-        """Write the encoder to one torch file (config, weights, EMA target, metadata), atomically.
 
-        :param path: the file to write
-        :param overwrite: replace an existing file (``FileExistsError`` otherwise)
-        :param target_encoder: the pretraining's EMA target (default ``self.target_state_dict`` when known)
-        :param metadata: extra metadata (plain values), merged over ``self.metadata``
-        """
-        path = os.fspath(path)
-        if os.path.exists(path) and not overwrite:
-            raise FileExistsError(f"{path}: exists; pass overwrite=True to replace it")
-        target = self.target_state_dict if target_encoder is None else target_encoder.state_dict()
-        atomic_torch_save({
-            "format": _PIXEL_ENCODER_FORMAT, "version": _PIXEL_ENCODER_FORMAT_VERSION, "config": self.config,
-            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
-            "target_state_dict": None if target is None else {k: v.detach().cpu().clone() for k, v in target.items()},
-            "metadata": {**self.metadata, **(metadata or {})},
-        }, path)
+def make_encoder(observation_space: spaces.Space, **kwargs: Any) -> BaseEncoder:
+    """The package's encoder for an observation space: a :class:`PixelBisimEncoder` for image frame stacks
+    (``Box(0, 255, (C, H, W), uint8)``), a :class:`~sb3_bisim.extractors.BisimEncoder` for a vector ``Box``.
 
-    @classmethod
-    def load(cls, path: str | os.PathLike, frozen: bool = True) -> PixelBisimEncoder:
-        """Rebuild the encoder saved at ``path`` (its observation space comes from the file)."""
-        shape = tuple(int(d) for d in _read_pixel_encoder_file(path)["config"].get("observation_shape", ()))
-        return cls(spaces.Box(0, 255, shape=shape, dtype=np.uint8), pretrained=path, frozen=frozen)
+    :param observation_space: the observation space
+    :param kwargs: the encoder's keyword arguments (``features_dim``, ``pretrained``, ``net_arch``...)
+    :return: the encoder
+    :raises ValueError: for a space neither encoder takes, or a setting the chosen one does not have (e.g.
+        feature normalisation of an image encoder)
+    """
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(f"make_encoder: expected a Box observation space (states or image frame stacks), got "
+                         f"{type(observation_space).__name__}")
+    is_image = len(observation_space.shape) == 3 and observation_space.dtype == np.uint8
+    cls: type[BaseEncoder] = PixelBisimEncoder if is_image else BisimEncoder
+    if not cls.supports_feature_normalization and any(kwargs.get(k) is not None for k in ("feature_mean", "feature_std")):
+        raise ValueError(f"make_encoder: feature_mean/feature_std: {cls.__name__} has no feature normalisation "
+                         f"({cls.feature_normalization_refusal})")
+    accepted = set(inspect.signature(cls.__init__).parameters) - {"self", "observation_space"}
+    unknown = sorted(set(kwargs) - accepted)
+    if unknown:
+        raise ValueError(f"make_encoder: {cls.__name__} for observations of shape {observation_space.shape} takes no "
+                         f"{', '.join(unknown)}; its settings are {', '.join(sorted(accepted))}")
+    return cls(observation_space, **{k: v for k, v in kwargs.items() if k not in ("feature_mean", "feature_std")
+                                     or cls.supports_feature_normalization})

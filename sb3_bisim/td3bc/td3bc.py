@@ -34,7 +34,7 @@ from sb3_bisim.checks import check_number
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.loading import as_dataset
 from sb3_bisim.errors import TrainingDivergedError
-from sb3_bisim.extractors import BisimEncoder, NormalizedFlattenExtractor
+from sb3_bisim.extractors import BaseEncoder, BisimEncoder, NormalizedFlattenExtractor
 from sb3_bisim.safe_load import (
     ARRAY,
     BOUNDED_BOX,
@@ -270,7 +270,7 @@ class TD3BC(TD3):
         super()._setup_model()
         extractor_kwargs = self.policy_kwargs.get("features_extractor_kwargs") or {}
         encoder = self.actor.features_extractor
-        if isinstance(encoder, BisimEncoder) and extractor_kwargs.get("pretrained") and encoder.frozen:
+        if isinstance(encoder, BaseEncoder) and extractor_kwargs.get("pretrained") and encoder.frozen:
             # The saved model must not depend on the encoder file: keep its architecture in the policy kwargs
             # (the weights are in the policy's state_dict) and re-freeze from the flag below at load.
             self.policy_kwargs["features_extractor_kwargs"] = encoder.architecture_kwargs()
@@ -401,7 +401,7 @@ class TD3BC(TD3):
     def _check_feature_normalization(self) -> None:
         """``normalize_features`` needs a pretrained, frozen ``BisimEncoder`` (or one to pretrain)."""
         encoder = self.actor.features_extractor
-        if not isinstance(encoder, BisimEncoder) or (self.pretrain is None and not self._pretrained):
+        if not isinstance(encoder, BaseEncoder) or (self.pretrain is None and not self._pretrained):
             raise ValueError(f"{type(self).__name__}: normalize_features=True normalises the features of a frozen "
                              "pretrained BisimEncoder: pass pretrain=dict(...) or policy_kwargs=dict("
                              "features_extractor_class=BisimEncoder, features_extractor_kwargs=dict(pretrained=path)); "
@@ -412,7 +412,7 @@ class TD3BC(TD3):
         """Give the four frozen encoders the features' mean and std over the dataset's states (once: a loaded model
         keeps its own), and keep them in the policy kwargs so that a saved model rebuilds them."""
         encoder = self.actor.features_extractor
-        assert isinstance(encoder, BisimEncoder)
+        assert isinstance(encoder, BaseEncoder)
         if encoder.feature_normalizer is None:
             if self.dataset is None:
                 raise ValueError(f"{type(self).__name__}: normalize_features needs the dataset to compute the features' "
@@ -428,7 +428,7 @@ class TD3BC(TD3):
     def _frozen_encoder(self) -> BisimEncoder | None:
         """The actor's encoder when all four extractors are the same frozen ``BisimEncoder`` (so features can be cached)."""
         extractors = self._extractors()
-        if not all(isinstance(e, BisimEncoder) and e.frozen for e in extractors):
+        if not all(isinstance(e, BaseEncoder) and e.frozen for e in extractors):
             return None
         reference = extractors[0].state_dict()
         for other in extractors[1:]:
