@@ -53,18 +53,22 @@ class PixelReplayBuffer(OfflineReplayBuffer):
     :param dataset: an ``ImageDataset`` (or a path / id that loads as one); None for an empty placeholder
     :param n_step: n of the n-step returns (1: plain transitions, ``discounts`` None)
     :param gamma: the discount of the n-step returns
+    :param generator: the CPU ``torch.Generator`` the rows are drawn with (the frames stay in host memory, so the
+        rows are drawn there whatever the device); default: a new one, seeded by :meth:`seed_sampler` (TD3BC and
+        DrQBC seed it from the model's seed and checkpoint its state)
     """
 
     def __init__(self, buffer_size: int, observation_space: spaces.Space, action_space: spaces.Space,
                  device: th.device | str = "auto", n_envs: int = 1, optimize_memory_usage: bool = False,
                  handle_timeout_termination: bool = True, dataset: OfflineDataset | str | os.PathLike | None = None,
-                 n_step: int = 1, gamma: float = 0.99):
+                 n_step: int = 1, gamma: float = 0.99, generator: th.Generator | None = None):
         if int(n_step) < 1:
             raise ValueError(f"PixelReplayBuffer: n_step: expected a positive integer, got {n_step}")
         self.n_step, self.gamma = int(n_step), float(gamma)
         self.image_dataset: ImageDataset | None = None
         super().__init__(buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage,
-                         handle_timeout_termination, dataset=dataset)
+                         handle_timeout_termination, dataset=dataset, device_sampling=False)
+        self.generator = generator if generator is not None else th.Generator()
 
     def load_dataset(self, dataset: OfflineDataset | str | os.PathLike) -> None:
         """Hold ``dataset``'s frames by reference and its per-row arrays (no frame is copied)."""
@@ -95,8 +99,11 @@ class PixelReplayBuffer(OfflineReplayBuffer):
         source = self.image_dataset.next_observations if next_obs else self.image_dataset.observations
         return source[rows]
 
-    def _n_step(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The last row of each window, its discounted reward sum, its terminal flag and ``gamma^L``."""
+    def n_step_targets(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The last row of each row's n-step window, its discounted reward sum, its terminal flag and ``gamma^L``.
+
+        :param rows: ``(B,)`` row indices
+        """
         length = self.windows[rows]
         offsets = np.arange(self.n_step)
         inside = offsets[None, :] < length[:, None]
@@ -105,14 +112,32 @@ class PixelReplayBuffer(OfflineReplayBuffer):
         last = rows + length - 1
         return last, rewards.astype(np.float32), self.dones[last], (self.gamma ** length)[:, None].astype(np.float32)
 
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
-        """A uniform batch drawn on the host (numpy's global generator, as SB3's buffers): the frames stay in host
-        memory and only the batch's stacks are gathered and moved to the device."""
+    def sample_rows(self, batch_size: int, high: int | None = None) -> np.ndarray:
+        """``batch_size`` uniform row indices in ``[0, high)`` (default: the dataset's rows), drawn on the host with
+        :attr:`generator`.
+
+        :param batch_size: how many
+        :param high: the bound (e.g. the number of cached feature copies)
+        """
         if self.dataset_size == 0:
             raise RuntimeError("PixelReplayBuffer is empty: pass dataset=... or call load_dataset(dataset) first")
-        return self._get_samples(np.random.randint(0, self.dataset_size, size=batch_size), env=env)
+        bound = self.dataset_size if high is None else int(high)
+        return th.randint(bound, (batch_size,), generator=self.generator).numpy()
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """A uniform batch drawn on the host (:meth:`sample_rows`): the frames stay in host memory and only the
+        batch's stacks are gathered and moved to the device."""
+        return self.samples_at_rows(self.sample_rows(batch_size), env=env)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        return self.samples_at_rows(batch_inds, env=env)
+
+    def samples_at_rows(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """The transitions (n-step ones with ``n_step > 1``) at the row indices ``batch_inds``, on the device.
+
+        :param batch_inds: ``(B,)`` row indices
+        :param env: SB3's VecNormalize of the rewards, if any
+        """
         batch_inds = np.asarray(batch_inds)
         obs = self.stacked(batch_inds)
         if self.n_step == 1:
@@ -120,7 +145,13 @@ class PixelReplayBuffer(OfflineReplayBuffer):
             data: tuple[Any, ...] = (obs, self.actions[batch_inds, 0], next_obs, self.dones[batch_inds],
                                      self._normalize_reward(self.rewards[batch_inds], env))
             return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
-        last, rewards, dones, discounts = self._n_step(batch_inds)
+        last, rewards, dones, discounts = self.n_step_targets(batch_inds)
         data = (obs, self.actions[batch_inds, 0], self.stacked(last, next_obs=True), dones,
                 self._normalize_reward(rewards, env), discounts)
         return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        saved = state.get("generator")
+        super().__setstate__(state)
+        self.generator = th.Generator()  # always a host generator here (the parent's only with device sampling)
+        self.set_sampler_state(saved)

@@ -119,7 +119,7 @@ def _poisoned_model(steps: int) -> TD3BC:
 
 def test_a_nan_loss_stops_td3bc_naming_its_step():
     model = _poisoned_model(20)
-    with pytest.raises(TrainingDivergedError, match="critic loss is NaN or infinite at gradient step 21"):
+    with pytest.raises(TrainingDivergedError, match="train/critic_loss is NaN or infinite at gradient step 21"):
         model.learn(30, log_interval=10, reset_num_timesteps=False)
 
 

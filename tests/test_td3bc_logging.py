@@ -9,7 +9,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_bisim import TD3BC, OfflineDataset
-from sb3_bisim.td3bc.td3bc import _TRAIN_LOG_KEYS
 
 TRAIN_KEYS = ("train/actor_loss", "train/critic_loss", "train/bc_loss", "train/q_mean", "train/lambda")
 
@@ -43,7 +42,7 @@ class ItemEveryStep:
 
     def add(self, group: str, value: th.Tensor) -> None:
         values = [value.item()] if value.dim() == 0 else value.tolist()
-        for key, v in zip(_TRAIN_LOG_KEYS[group], values):
+        for key, v in zip(TD3BC.train_log_keys[group], values):
             self.model._logger.record_mean(key, v)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -87,6 +87,11 @@ class DrQBC(TD3BC):
     :param pretrain: keyword arguments of :func:`~sb3_bisim.bisim.pixel_pretrain.pretrain_pixel_encoder`
     :param kwargs: the other arguments of :class:`TD3BC` (``policy_kwargs``, ``seed``, ``device``, ``verbose``...)
     """
+
+    #: one entry per gradient step: DrQ+BC updates the actor at every step
+    train_log_keys: ClassVar[dict[str, tuple[str, ...]]] = {
+        "critic": ("train/critic_loss", "train/actor_loss", "train/bc_loss"),
+    }
 
     def __init__(self, policy: Any, env: Any, dataset: OfflineDataset | str | os.PathLike | None = None,
                  learning_rate: float = 3e-4, batch_size: int = 256, tau: float = 0.01, gamma: float = 0.99,
@@ -211,15 +216,15 @@ class DrQBC(TD3BC):
     def _batch(self, batch_size: int) -> tuple[Any, th.Tensor, th.Tensor]:
         """A batch, and the inputs of the trunks for its observations and next observations (augmented)."""
         buffer: PixelReplayBuffer = self.replay_buffer  # type: ignore[assignment]
-        rows = np.random.randint(0, buffer.dataset_size, size=batch_size)
+        rows = buffer.sample_rows(batch_size)  # the buffer's seeded generator: checkpointed, resumed exactly
         if self._feature_cache is not None:  # cached frozen features: no frame is read
-            last, rewards, dones, discounts = buffer._n_step(rows)
+            last, rewards, dones, discounts = buffer.n_step_targets(rows)
             to = buffer.to_torch
             data = (to(buffer.actions[rows, 0]), to(dones), to(rewards), to(discounts))
-            copy = th.as_tensor(np.random.randint(0, len(self._feature_cache[0]), size=batch_size), device=self.device)
+            copy = th.as_tensor(buffer.sample_rows(batch_size, high=len(self._feature_cache[0])), device=self.device)
             obs_rows, next_rows = th.as_tensor(rows, device=self.device), th.as_tensor(last, device=self.device)
             return data, self._feature_cache[0][copy, obs_rows], self._feature_cache[1][copy, next_rows]
-        samples = buffer._get_samples(rows)
+        samples = buffer.samples_at_rows(rows)
         discounts = samples.discounts if samples.discounts is not None else th.full_like(samples.rewards, self.gamma)
         data = (samples.actions, samples.dones, samples.rewards, discounts)
         obs, next_obs = self._augment(samples.observations), self._augment(samples.next_observations)
@@ -274,11 +279,10 @@ class DrQBC(TD3BC):
             self.actor.optimizer.step()
             with th.no_grad():
                 th._foreach_lerp_(self._target_params, self._online_params, self.tau)
-            self.logger.record_mean("train/critic_loss", critic_loss.item())  # type: ignore[union-attr]
-            self.logger.record_mean("train/actor_loss", actor_loss.item())
-            self.logger.record_mean("train/bc_loss", bc_loss.item())
-            self.logger.record_mean("train/actor_std", std)
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+            # no .item(): the losses stay on the device until the logger is read (TD3BC's pending means)
+            self._train_logs.add("critic", th.stack((critic_loss, actor_loss, bc_loss)).detach())  # type: ignore[arg-type]
+            self._logger.record_mean("train/actor_std", std)
+        self._logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_feature_cache"]

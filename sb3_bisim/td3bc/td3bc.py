@@ -162,6 +162,12 @@ class TD3BC(TD3):
     }
     policy: TD3Policy
     replay_buffer: OfflineReplayBuffer
+    #: the ``train/*`` keys ``train`` logs, by group of values added together (see ``_PendingMeans``); the group
+    #: "critic" holds one entry per gradient step, "actor" one per actor update (every ``policy_delay`` steps)
+    train_log_keys: ClassVar[dict[str, tuple[str, ...]]] = {
+        "critic": ("train/critic_loss",),
+        "actor": ("train/actor_loss", "train/bc_loss", "train/q_mean", "train/lambda"),
+    }
 
     def __init__(
         self,
@@ -219,7 +225,7 @@ class TD3BC(TD3):
         self.cache_features = cache_features
         self.compile = compile
         # train/* values of the steps since the logger was last read, as tensors (see the ``logger`` property)
-        self._train_logs = _PendingMeans(_TRAIN_LOG_KEYS)
+        self._train_logs = _PendingMeans(self.train_log_keys)
         self._update_fns: dict[bool, tuple[Any, Any, Any]] = {}
         # True once the extractors hold pretrained, frozen weights (pretrain step run, or a pretrained file given);
         # saved with the model, so that TD3BC.load freezes them again
@@ -282,7 +288,7 @@ class TD3BC(TD3):
             if self._pretrained:
                 self._normalize_features()
         self._gather_polyak_params()
-        self._train_logs = _PendingMeans(_TRAIN_LOG_KEYS)
+        self._train_logs = _PendingMeans(self.train_log_keys)
         self._update_fns = {}
         if isinstance(self.replay_buffer, OfflineReplayBuffer):
             self.replay_buffer.seed_sampler(self.seed)
@@ -310,13 +316,13 @@ class TD3BC(TD3):
         if bad is None:
             return
         pending.clear()
-        group, row, rows = bad
-        if group == "critic":  # one entry per gradient step
-            step = self._n_updates - rows + row + 1
-        else:  # one entry per actor update, every policy_delay steps
+        group, key, row, rows = bad
+        if group == "actor":  # one entry per actor update, every policy_delay steps
             last = self._n_updates - self._n_updates % self.policy_delay
             step = last - (rows - 1 - row) * self.policy_delay
-        raise TrainingDivergedError(f"{type(self).__name__}: training diverged: the {group} loss is NaN or infinite at "
+        else:  # one entry per gradient step
+            step = self._n_updates - rows + row + 1
+        raise TrainingDivergedError(f"{type(self).__name__}: training diverged: {key} is NaN or infinite at "
                                     f"gradient step {step}; the model is not saved (the last checkpoint, if any, is "
                                     "from before it). Check the dataset and the encoder, or lower the learning rate")
 
@@ -560,7 +566,7 @@ class TD3BC(TD3):
             bc_loss = F.mse_loss(pi, actions)
             q_mean = q.mean()
             actor_loss = -lmbda * q_mean + bc_loss
-            return actor_loss, th.stack((actor_loss, bc_loss, q_mean, lmbda)).detach()  # the order of _TRAIN_LOG_KEYS
+            return actor_loss, th.stack((actor_loss, bc_loss, q_mean, lmbda)).detach()  # the order of train_log_keys
 
         keep: Any = th.Tensor.detach
         if self.compile:
@@ -739,11 +745,6 @@ class TD3BC(TD3):
                 **encoder_fields(pretrain_encoder, BisimEncoder, values)}
 
 
-#: the ``train/*`` keys TD3BC logs, by group: the critic's every step, the actor's every ``policy_delay`` steps
-_TRAIN_LOG_KEYS: dict[str, tuple[str, ...]] = {
-    "critic": ("train/critic_loss",),
-    "actor": ("train/actor_loss", "train/bc_loss", "train/q_mean", "train/lambda"),
-}
 #: ``torch.compile`` modes that capture CUDA graphs (their outputs are overwritten by the next replay)
 _CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
 
@@ -813,16 +814,17 @@ class _PendingMeans:
         for group in self.keys:
             self._chunks[group], self._recent[group] = [], []
 
-    def first_non_finite(self) -> tuple[str, int, int] | None:
-        """``(group, row, rows)`` of the first pending entry holding NaN or infinity (of ``rows`` pending in that
-        group), or None; the values stay pending."""
+    def first_non_finite(self) -> tuple[str, str, int, int] | None:
+        """``(group, key, row, rows)`` of the first pending entry holding NaN or infinity (``key`` its first such
+        value's, of ``rows`` pending in that group), or None; the values stay pending."""
         for group, names in self.keys.items():
             parts = self._chunks[group] + ([th.stack(self._recent[group])] if self._recent[group] else [])
             if not parts:
                 continue
-            finite = th.isfinite(th.cat(parts).reshape(-1, len(names))).all(dim=1)
+            finite = th.isfinite(th.cat(parts).reshape(-1, len(names)))
             if not bool(finite.all()):
-                return group, int(th.nonzero(~finite)[0, 0]), len(finite)
+                row = int(th.nonzero(~finite.all(dim=1))[0, 0])
+                return group, names[int(th.nonzero(~finite[row])[0, 0])], row, len(finite)
         return None
 
     def flush(self, logger: Logger) -> None:
