@@ -2,7 +2,7 @@
 PYTHON ?= python3
 PIP ?= $(PYTHON) -m pip
 
-.PHONY: install install-test demo test test-slow lint bench
+.PHONY: install install-test install-docs demo test test-slow lint bench docs docs-check
 
 install:
 	$(PIP) install torch==2.13.0 || $(PIP) install "torch>=2.8"
@@ -11,6 +11,10 @@ install:
 install-test:
 	$(PIP) install torch==2.13.0 || $(PIP) install "torch>=2.8"
 	$(PIP) install -e ".[test,plots,zoo,notebook]"
+
+install-docs:
+	$(PIP) install torch==2.13.0 || $(PIP) install "torch>=2.8"
+	$(PIP) install -e ".[docs]"
 
 # one torch thread unless OMP_NUM_THREADS says otherwise: the demo's measured setting, and with a busy second core
 # two OpenMP threads made these small networks several times slower
@@ -29,3 +33,13 @@ lint:
 
 bench:
 	$(PYTHON) benchmarks/speed_td3bc.py
+
+# the documentation site, docs/_build/html/index.html; warnings are errors (a broken reference, a docstring that is not
+# reST, a notebook cell that raises, a public class or function on no API page)
+docs: install-docs
+	$(PYTHON) -m sphinx -W --keep-going -b html docs docs/_build/html
+
+# every built page in headless Chromium (Debian's package: apt-get install chromium): fails on a page that does not
+# render or an image that does not load
+docs-check:
+	$(PYTHON) docs/check_pages.py

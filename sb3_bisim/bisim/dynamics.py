@@ -72,7 +72,7 @@ class LatentDynamics(nn.Module):
     """An ensemble of Gaussian MLPs predicting the next latent from ``[latent, action]`` (see the module docstring).
 
     :param latent_dim: d, the encoder's number of features
-    :param action_dim: |A|
+    :param action_dim: ``|A|``
     :param n_members: models in the ensemble (5 in the authors' code)
     :param hidden_dim: width of both hidden layers (512 in the authors' code)
     """
@@ -109,7 +109,7 @@ class LatentDynamics(nn.Module):
         """A next latent ``mu + sigma * eps`` from one member drawn at random, without gradient.
 
         :param latent: the target encoder's embeddings of the states, shape (B, d)
-        :param action: the actions, shape (B, |A|)
+        :param action: the actions, shape ``(B, |A|)``
         :param generator: draws the member, then the noise (on the device of ``latent``)
         :param mean: return the drawn member's mean ``mu`` instead of the sample (not the authors'). The noise is
             drawn all the same, so the generator's stream, hence every later batch, is the sample's

@@ -1,7 +1,7 @@
 """Bisimulation objectives of Zang et al. (NeurIPS 2023): SimSR and MICo with the expectile loss (EBS) and reward scaling (RS).
 
 All functions are pure (tensors in, tensors out). For a batch of B transitions every one of the B x B pairs
-(i, j), the diagonal included as in the paper's Algorithm 2, gets
+(i, j), the diagonal included as in the paper's Algorithm 2, gets::
 
     target_distance_ij = reward_scale * |r_i - r_j| + gamma * D(next_z_target_i, next_z_target_j)   (Eq. 9)
     residual_ij        = target_distance_ij - prediction_ij                                           (Eq. 6)

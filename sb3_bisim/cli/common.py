@@ -71,7 +71,7 @@ def number(low: float, high: float = math.inf, *, high_open: bool = False) -> Ca
     return parse
 
 
-#: argparse ``type``s of the common kinds of options
+#: argparse ``type`` functions of the common kinds of options
 positive_int = integer(1, expected="a positive integer")
 non_negative_int = integer(0, expected="0 (off) or a positive integer")
 seed = integer(0, SEED_MAX, expected=f"an integer in [0, {SEED_MAX}] (numpy's seed range)")
