@@ -140,16 +140,17 @@ def test_check_finite_names_a_nan_weight():
 
 
 class _PoisonAt(BaseCallback):
-    """Fill the encoder's weights with NaN after step ``at`` (the next step's loss is then NaN)."""
+    """Fill the weights of the model's ``part`` (its encoder, its critic) with NaN at step ``at`` (the next update's
+    loss is then NaN)."""
 
-    def __init__(self, at: int):
+    def __init__(self, at: int, part: str = "encoder"):
         super().__init__()
-        self.at = at
+        self.at, self.part = at, part
 
     def _on_step(self) -> bool:
         if self.model.num_timesteps == self.at:
             with th.no_grad():
-                for parameter in self.model.encoder.parameters():
+                for parameter in getattr(self.model, self.part).parameters():
                     parameter.fill_(NAN)
         return True
 
@@ -170,25 +171,12 @@ def _run_config(path, **kwargs):
                        log_interval=5, checkpoint_freq=10, device="cpu", **kwargs)
 
 
-class _PoisonCritic(BaseCallback):
-    def __init__(self, at: int):
-        super().__init__()
-        self.at = at
-
-    def _on_step(self) -> bool:
-        if self.model.num_timesteps == self.at:
-            with th.no_grad():
-                for parameter in self.model.critic.parameters():
-                    parameter.fill_(NAN)
-        return True
-
-
 def test_a_run_that_diverges_keeps_its_last_good_checkpoint_and_writes_no_model(tmp_path):
     from sb3_bisim.data import save_dataset
     from sb3_bisim.experiment import read_resume_state, run_train
     data = save_dataset(small_dataset(), tmp_path / "d.hdf5")
     with pytest.raises(TrainingDivergedError, match="gradient step 25"):  # the update after the callback at 25
-        run_train(_run_config(data), tmp_path / "run", callback=[_PoisonCritic(25)])
+        run_train(_run_config(data), tmp_path / "run", callback=[_PoisonAt(25, "critic")])
     assert read_resume_state(tmp_path / "run" / "checkpoint.zip")["num_timesteps"] == 20
     assert not (tmp_path / "run" / "model.zip").exists() and not (tmp_path / "run" / "result.json").exists()
 
@@ -213,7 +201,7 @@ def test_a_checkpoint_with_a_bad_resume_field_is_refused_naming_it(tmp_path, fie
     from sb3_bisim.experiment import RESUME_MEMBER, read_resume_state, run_train
     data = save_dataset(small_dataset(), tmp_path / "d.hdf5")
     with pytest.raises(TrainingDivergedError):  # stop at a checkpoint: a divergence after step 20 keeps it
-        run_train(_run_config(data), tmp_path / "run", callback=[_PoisonCritic(25)])
+        run_train(_run_config(data), tmp_path / "run", callback=[_PoisonAt(25, "critic")])
     checkpoint = tmp_path / "run" / "checkpoint.zip"
     with zipfile.ZipFile(checkpoint) as archive:
         members = {name: archive.read(name) for name in archive.namelist()}
