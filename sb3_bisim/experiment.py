@@ -29,6 +29,7 @@ import contextlib
 import csv
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import random
@@ -47,7 +48,7 @@ from stable_baselines3.common.logger import Logger
 from sb3_bisim.bisim.pixel_pretrain import PixelBisimPretrainer
 from sb3_bisim.bisim.pretrain import BisimPretrainer
 from sb3_bisim.callbacks import BisimResidualCallback, EffectiveDimensionCallback, NormalizedScoreEvalCallback
-from sb3_bisim.checks import check_number, parse_json
+from sb3_bisim.checks import check_finite_tensors, check_number, parse_json
 from sb3_bisim.data import OfflineDataset, as_dataset, load_dataset
 from sb3_bisim.data.image_dataset import ImageDataset
 from sb3_bisim.data.pixels import make_pixel_env
@@ -56,7 +57,7 @@ from sb3_bisim.errors import ModelFileError, OutputExistsError, SB3BisimError
 from sb3_bisim.extractors import BisimEncoder, read_encoder_file
 from sb3_bisim.pixel_extractors import PixelBisimEncoder
 from sb3_bisim.td3bc import TD3BC
-from sb3_bisim.utils import make_logger, write_file_atomically, write_json_atomically
+from sb3_bisim.utils import available_memory, format_bytes, make_logger, write_file_atomically, write_json_atomically
 
 try:
     import fcntl
@@ -196,6 +197,19 @@ def _check_non_negative(name: str, value: int) -> None:
         raise ValueError(f"{name}: expected 0 (off) or a positive integer, got {value!r}")
 
 
+def _check_batch_fits(batch_size: Any, dataset: OfflineDataset, name: str, pairs: bool = False) -> None:
+    """Refuse, before any folder is made, a batch whose arrays (and, for a pretraining objective, its batch x batch
+    distances) do not fit in the memory available now: ``--batch-size 2**40`` is one line, not a failed allocation."""
+    if not isinstance(batch_size, int) or isinstance(batch_size, bool):
+        return  # a bad type is named by the learner's own check
+    row = 4 * (2 * math.prod(dataset.observation_space.shape) + math.prod(dataset.action_space.shape) + 3)
+    need = batch_size * row + (4 * batch_size * batch_size if pairs else 0)
+    available = available_memory()
+    if available is not None and need > available:
+        raise ValueError(f"{name}: expected a batch that fits in memory ({format_bytes(available)} available), got "
+                         f"{batch_size} rows ({format_bytes(need)})")
+
+
 def _jsonable(payload: Any) -> Any:
     return json.loads(json.dumps(payload, default=str))
 
@@ -305,6 +319,10 @@ def _run_folder(out: str | os.PathLike, kind: _RunKind, config: Any, force: bool
         raise RunFolderError(f"{folder}: exists and is not a folder")
     folder.mkdir(parents=True, exist_ok=True)
     with _exclusive(folder):
+        # SB3's csv logger opens progress.csv in place: a link there would truncate the file it points to
+        if (folder / "progress.csv").is_symlink():
+            raise RunFolderError(f"{folder / 'progress.csv'}: is a symbolic link, which the run would write through "
+                                 f"(to '{os.readlink(folder / 'progress.csv')}'); remove it")
         settings = _settings(config)
         _claim(folder, kind, settings, force)
         resume = bool(_present(folder, kind.checkpoints))
@@ -380,7 +398,8 @@ def _unlink(folder: pathlib.Path, names: Sequence[str]) -> None:
 @contextlib.contextmanager
 def _exclusive(folder: pathlib.Path) -> Iterator[None]:
     """A non-blocking lock on ``folder/.run.lock``: two runs in one folder would overwrite each other's files."""
-    fd = os.open(folder / ".run.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    # never through a link (O_NOFOLLOW: a link there is an OSError), which would create the file it points to
+    fd = os.open(folder / ".run.lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
     try:
         if fcntl is not None:
             try:
@@ -394,7 +413,7 @@ def _exclusive(folder: pathlib.Path) -> Iterator[None]:
 
 def _read_json(path: pathlib.Path) -> Any:
     try:
-        return json.loads(path.read_text())
+        return parse_json(path.read_bytes(), str(path))  # nested too deep: a ValueError, not a RecursionError
     except (OSError, ValueError):
         return None
 
@@ -451,6 +470,10 @@ _HISTORY_KEYS: dict[type, tuple[str, ...]] = {
     EffectiveDimensionCallback: ("effective_dims", "effective_dims_eig", "feature_norms"),
     BisimResidualCallback: ("residual_means", "residual_abs", "residual_positive_fracs"),
 }
+
+
+#: the history attributes that hold ``(step, value)`` pairs
+_PAIR_KEYS = frozenset(k for cls, keys in _HISTORY_KEYS.items() if cls is not NormalizedScoreEvalCallback for k in keys)
 
 
 def _history_keys(callback: BaseCallback) -> tuple[str, ...]:
@@ -527,8 +550,13 @@ class _TrainCheckpoint(_TimedCallback):
                 raise ModelFileError(f"{self.path}: member {RESUME_MEMBER}: field 'rng': not the RNG states a "
                                      f"checkpoint holds ({type(error).__name__}); pass --force to start over") from None
             self.model.set_sampler_state(self.resume_state.get("sampler"))  # the device-sampling generator's
-            self.logger.name_to_value.update(self.resume_state["logger"]["values"])
-            self.logger.name_to_count.update(self.resume_state["logger"]["counts"])
+            saved = self.resume_state["logger"]
+            self.logger.name_to_value.update(saved["values"])
+            self.logger.name_to_count.update(saved["counts"])
+            # SB3's dump zips the values with their excluded outputs: every restored value needs an entry
+            excluded = saved.get("excluded", {})
+            for key in saved["values"]:
+                self.logger.name_to_excluded.setdefault(key, tuple(excluded.get(key, ())))
 
     def _on_step(self) -> bool:
         done = self.model.num_timesteps - 1
@@ -546,7 +574,8 @@ class _TrainCheckpoint(_TimedCallback):
         self.model.check_finite()  # never a checkpoint of diverged weights: the last good one stays
         state = {"format": _RESUME_FORMAT, "version": 1, "num_timesteps": done, "rng": rng_state(),
                  "sampler": self.model.sampler_state(),
-                 "logger": {"values": dict(self.logger.name_to_value), "counts": dict(self.logger.name_to_count)},
+                 "logger": {"values": dict(self.logger.name_to_value), "counts": dict(self.logger.name_to_count),
+                            "excluded": {k: list(v or ()) for k, v in self.logger.name_to_excluded.items()}},
                  "callbacks": _histories(self.callbacks), "wall_time_s": self.elapsed(),
                  "resumed_at": list((self.resume_state or {}).get("resumed_at", [])), "evaluated": evaluated}
         model = self.model
@@ -596,8 +625,39 @@ def _check_resume_state(state: dict[str, Any], where: str) -> None:
     logger = state["logger"]
     if not all(isinstance(logger.get(key), dict) for key in ("values", "counts")):
         raise ValueError(f"{where}: field 'logger': expected objects 'values' and 'counts'")
+    for key, value in logger["values"].items():
+        check_number(f"{where}: field 'logger', value {key[:60]!r}", value)
+    for key, value in logger["counts"].items():
+        check_number(f"{where}: field 'logger', count {key[:60]!r}", value, low=0, integer=True)
+    excluded = logger.get("excluded", {})
+    if not isinstance(excluded, dict) or not all(
+            isinstance(v, list) and all(isinstance(name, str) for name in v) for v in excluded.values()):
+        raise ValueError(f"{where}: field 'logger': expected 'excluded' to map keys to lists of output names")
+    _check_histories(state["callbacks"], where)
     if not isinstance(state.get("evaluated", False), bool):
         raise ValueError(f"{where}: field 'evaluated': expected true or false")
+
+
+def _check_histories(saved: Any, where: str) -> None:
+    """Saved callback histories, ``{callback: {key: [value or [step, value], ...]}}``, each value a finite number
+    (``ValueError`` naming the entry)."""
+    if not isinstance(saved, dict):
+        raise ValueError(f"{where}: field 'callbacks': expected a JSON object, got {type(saved).__name__}")
+    for name, histories in saved.items():
+        field = f"{where}: field 'callbacks', entry {name[:60]!r}"
+        if not isinstance(histories, dict):
+            raise ValueError(f"{field}: expected a JSON object, got {type(histories).__name__}")
+        for key, values in histories.items():
+            if not isinstance(values, list):
+                raise ValueError(f"{field}, key {key[:60]!r}: expected a list, got {type(values).__name__}")
+            pairs = key in _PAIR_KEYS  # the diagnostics' histories hold (step, value) pairs, the evaluation's values
+            for value in values:
+                if pairs:
+                    if not (isinstance(value, list) and len(value) == 2):
+                        raise ValueError(f"{field}, key {key[:60]!r}: expected [step, value] pairs, got {value!r:.40}")
+                    check_number(f"{field}, key {key[:60]!r}: step", value[0], low=0, integer=True)
+                    value = value[1]
+                check_number(f"{field}, key {key[:60]!r}", value)
 
 
 class _PretrainCheckpoint(_TimedCallback):
@@ -665,6 +725,7 @@ def run_pretrain(config: PretrainConfig, out: str | os.PathLike, *, dataset: Off
     # an image dataset: the convolutional encoder, on random-shifted frame stacks; built before the folder, so that
     # settings the objective refuses fail before any file is written
     pretrainer = PixelBisimPretrainer if isinstance(dataset, ImageDataset) else BisimPretrainer
+    _check_batch_fits(config.objective.get("batch_size", 256), dataset, "pretraining: batch_size", pairs=True)
     trainer = pretrainer(dataset, seed=config.seed, device=config.device, verbose=verbose, **config.objective)
     with _run_folder(out, _PRETRAIN, config, force) as (folder, resume):
         checkpoint, sidecar = folder / "checkpoint.pt", folder / "diagnostics.json"
@@ -674,7 +735,7 @@ def run_pretrain(config: PretrainConfig, out: str | os.PathLike, *, dataset: Off
         saved = _resume_pretrain(trainer, diagnostics, checkpoint, sidecar, old_rows) if resume else {}
         resumed_at = [*_steps(saved.get("resumed_at")), trainer.num_timesteps] if resume else []
         saver = _PretrainCheckpoint(trainer, checkpoint, sidecar, config.checkpoint_freq, diagnostics, config.steps,
-                                    wall_time_s=float(saved.get("wall_time_s", 0.0)), resumed_at=resumed_at)
+                                    wall_time_s=_seconds(saved.get("wall_time_s")) or 0.0, resumed_at=resumed_at)
         encoder = trainer.learn(config.steps, callback=[*diagnostics, *callback, saver], progress_bar=progress_bar,
                                 log_interval=min(config.log_interval, config.steps))
         saver.save()  # the final checkpoint: a run killed from here on resumes at its last step and finishes again
@@ -706,6 +767,10 @@ def _resume_pretrain(trainer: BisimPretrainer, diagnostics: Sequence[BaseCallbac
     trainer.load_checkpoint(checkpoint)
     saved = _read_json(sidecar)
     saved = saved if isinstance(saved, dict) else {}
+    try:
+        _check_histories(saved.get("callbacks", {}), str(sidecar))
+    except ValueError as error:  # --force resumes a readable checkpoint of the same settings: name what to remove
+        raise ModelFileError(f"{error}; remove {checkpoint} to start over") from None
     # the start's evaluation of each diagnostic recomputes the checkpoint step's values
     _restore_histories(diagnostics, saved.get("callbacks", {}), trainer.num_timesteps)
     _replay_csv(trainer.logger, old_rows, trainer.num_timesteps, "bisim/steps")
@@ -720,13 +785,20 @@ def _steps(value: Any) -> list[int]:
     return list(value)
 
 
+def _seconds(value: Any) -> float | None:
+    """A saved ``wall_time_s`` (what is not a finite number >= 0 reads as unknown, None)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
+    return float(value) if ok else None
+
+
 def finished_pretrain(out: str | os.PathLike) -> dict[str, dict[str, list]] | None:
     """The diagnostics' curves of a finished pretraining run in ``out`` (None when it has not finished)."""
     folder = pathlib.Path(out)
     saved = _read_json(folder / "diagnostics.json")
     if not (folder / "encoder.pt").is_file() or (folder / "checkpoint.pt").exists() or not isinstance(saved, dict):
         return None
-    return saved.get("curves", {})
+    curves = saved.get("curves", {})
+    return curves if isinstance(curves, dict) else {}
 
 
 # ----------------------------------------------------------------------------- TD3BC
@@ -820,8 +892,9 @@ def _encoder_stage(config: TrainConfig, folder: pathlib.Path, dataset: OfflineDa
         if curves is None:
             curves = run_pretrain(pretrain, stage, dataset=dataset, force=not resume, progress_bar=progress_bar,
                                   verbose=verbose).diagnostics
-        saved = _read_json(stage / "diagnostics.json") or {}
-        timing = {"wall_time_s": saved.get("wall_time_s"), "resumed_at": list(saved.get("resumed_at") or [])}
+        saved = _read_json(stage / "diagnostics.json")
+        saved = saved if isinstance(saved, dict) else {}
+        timing = {"wall_time_s": _seconds(saved.get("wall_time_s")), "resumed_at": _steps(saved.get("resumed_at"))}
         return _copy_encoder(stage / "encoder.pt", folder), curves, timing
     if config.encoder is not None:
         source = pathlib.Path(config.encoder)
@@ -874,6 +947,9 @@ def run_train(config: TrainConfig, out: str | os.PathLike, *, dataset: OfflineDa
     if config.eval_freq >= 0 and env_id is None:
         raise ValueError(f"{dataset.source}: the dataset names no env to evaluate in: pass an env id, or eval_freq=-1")
     _check_algo(config, dataset)
+    _check_batch_fits(config.td3bc.get("batch_size", 256), dataset, f"{config.algo.upper()}: batch_size")
+    if config.pretrain is not None:
+        _check_batch_fits(config.pretrain.get("batch_size", 256), dataset, "pretraining: batch_size", pairs=True)
     if config.encoder is not None and config.algo == "td3bc":
         read_encoder_file(config.encoder)  # a bad encoder file (NaN weights, a bad config) fails before any folder
     config = dataclasses.replace(config, env_id=env_id)  # run.json names the env (``sb3-bisim evaluate`` reads it)
@@ -919,6 +995,10 @@ def _train_model(config: TrainConfig, checkpoint: pathlib.Path, dataset: Offline
     state = read_resume_state(checkpoint)
     algo = DrQBC if config.algo == "drqbc" else TD3BC
     model = algo.load(checkpoint, dataset=dataset, device=config.device, allow_pickle=allow_pickle)
+    try:
+        check_finite_tensors(model.policy.state_dict(), f"{checkpoint}: member policy.pth")
+    except ValueError as error:  # never written by a run (it checks before saving): an edited or damaged file
+        raise ModelFileError(f"{error}; remove {checkpoint} to start over") from None
     model.set_logger(make_logger(folder, verbose))
     _replay_csv(model.logger, old_rows, model.num_timesteps, "time/total_timesteps")
     return model, state

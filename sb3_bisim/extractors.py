@@ -136,11 +136,17 @@ def _check_sizes(config: dict[str, Any], path: str) -> None:
                 check_number(f"{path}: key 'config.{key}'", item, low=1, high=limit, integer=True)
         except ValueError as error:
             raise ModelFileError(str(error)) from None
+    largest = float(np.finfo(np.float32).max)  # the statistics become float32 buffers: 1e308 would be infinity
     for key in ("obs_mean", "obs_std"):
         values = config.get(key)
         if values is not None and (not isinstance(values, list) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in values)):
+                isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= largest for v in values)):
             raise ModelFileError(f"{path}: key 'config.{key}': expected a list of finite numbers, got {values!r:.80}")
+        if key == "obs_std" and values is not None and not all(v > 0 for v in values):
+            raise ModelFileError(f"{path}: key 'config.obs_std': expected numbers > 0, got {values!r:.80}")
+    if not isinstance(config.get("output_activation", True), bool):
+        raise ModelFileError(f"{path}: key 'config.output_activation': expected true or false, got "
+                             f"{config['output_activation']!r:.40}")
 
 
 def _feature_stat(values: Any, features_dim: int, key: str) -> list[float] | None:

@@ -41,7 +41,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     score = summary["normalized_score"]
     print(f"source:           {printable(str(dataset.source))}")
     print(f"env:              {dataset.env_id}")
-    print(f"recipe:           {dataset.metadata.get('recipe', '-')!s:.40}")
+    print(f"recipe:           {printable(str(dataset.metadata.get('recipe', '-')))[:40]}")
     print(f"transitions:      {summary['transitions']}")
     print(f"episodes:         {summary['episodes']} ({summary['terminals']} terminal)")
     print(f"mean return:      {summary['mean_return']:.2f} +- {summary['std_return']:.2f}")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.evaluation import evaluate_policy
 
+from sb3_bisim.checks import check_finite_tensors, parse_json
 from sb3_bisim.cli.common import UsageError, device, positive_int, seed
 from sb3_bisim.data.dataset import normalized_score, reference_scores
 from sb3_bisim.data.pixels import LIGHTINGS, make_pixel_env
@@ -23,11 +23,16 @@ from sb3_bisim.utils import write_json_atomically
 
 def _load(cls: type[TD3BC], path: Path, device: str, allow_pickle: bool) -> TD3BC:
     try:
-        return cls.load(path, device=device, allow_pickle=allow_pickle)
+        model = cls.load(path, device=device, allow_pickle=allow_pickle)
     except (SB3BisimError, FileNotFoundError):
         raise
     except Exception as error:  # a zip that is not an SB3 model, a truncated file...
         raise UsageError(f"{path}: not a readable {cls.__name__} model ({type(error).__name__}: {error})") from error
+    try:  # NaN weights would evaluate to a NaN return, reported as a result
+        check_finite_tensors(model.policy.state_dict(), f"{path}: member policy.pth")
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    return model
 
 
 def _run_settings(model: Path) -> dict[str, Any]:
@@ -36,7 +41,7 @@ def _run_settings(model: Path) -> dict[str, Any]:
     if not run_file.is_file():
         return {}
     try:
-        settings = json.loads(run_file.read_text())
+        settings = parse_json(run_file.read_bytes(), str(run_file))  # nested at most MAX_JSON_DEPTH levels
         if not isinstance(settings, dict):
             raise ValueError(f"expected a JSON object, got {type(settings).__name__}")
         return settings
@@ -108,6 +113,8 @@ def _cmd(args: argparse.Namespace) -> int:
     env.reset(seed=args.seed)
     returns, lengths = evaluate_policy(model, env, n_eval_episodes=args.episodes, deterministic=True,
                                        return_episode_rewards=True, warn=False)
+    if not np.isfinite(returns).all():  # never a NaN printed or written as a result
+        raise UsageError(f"{args.model}: the evaluation in {env_id} returned NaN or infinity; no result is written")
     mean, std = float(np.mean(returns)), float(np.std(returns))
     refs = reference_scores(env_id)
     score = None if refs is None else float(normalized_score(mean, *refs))

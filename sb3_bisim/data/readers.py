@@ -243,6 +243,7 @@ def _make_dataset(
 ) -> OfflineDataset:
     metadata = dict(extra_metadata or {})
     metadata.update(file_meta.get("metadata") or {})
+    _check_action_bounds(file_meta.get("action_low"), file_meta.get("action_high"), source)
     return OfflineDataset(
         **arrays,
         env_id=file_meta.get("env_id") or env_id,
@@ -254,6 +255,25 @@ def _make_dataset(
         metadata=metadata,
         source=source,
     )
+
+
+def _check_action_bounds(low: Any, high: Any, source: str) -> None:
+    """Action bounds read from a file are finite, with low <= high (a Box refuses NaN and low > high, SB3 infinities);
+    their shapes and types are checked by :class:`OfflineDataset`."""
+    bounds = {}
+    for key, value in (("action_low", low), ("action_high", high)):
+        if value is None:
+            continue
+        try:
+            bounds[key] = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            return  # not numbers: OfflineDataset names the key
+        if not np.isfinite(bounds[key]).all():
+            raise _fail(source, key, f"finite numbers, got {np.asarray(value).tolist()!r:.80}")
+    if len(bounds) == 2 and bounds["action_low"].shape == bounds["action_high"].shape and \
+            not (bounds["action_low"] <= bounds["action_high"]).all():
+        raise _fail(source, "action_low", f"values <= 'action_high', got {bounds['action_low'].tolist()!r:.60} and "
+                    f"{bounds['action_high'].tolist()!r:.60}")
 
 
 def _rows(value: np.ndarray, key: str, source: str) -> int:
@@ -305,7 +325,7 @@ def read_d4rl_hdf5(path: str | os.PathLike, env_id: str | None = None) -> Offlin
                                   **{f"infos/{k}": (n.shape, n.dtype) for k, n in info_nodes.items()}}, source)
             arrays = {key: node[()] for key, node in nodes.items()}
             infos = {key: node[()] for key, node in info_nodes.items()}
-    except OSError as error:
+    except (OSError, RuntimeError) as error:  # RuntimeError: h5py's, for a loop of soft links
         raise DatasetError(f"{source}: expected an HDF5 file, could not read it (not HDF5, or truncated): {error}") from None
     dataset = _from_d4rl_arrays(arrays.get, infos, file_meta, source, env_id)
     dataset.metadata = {**d4rl_meta, **dataset.metadata}
@@ -321,11 +341,11 @@ def _h5_node(group: h5py.Group, key: str, source: str) -> Any:
     try:
         if key not in group:
             return None
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, RuntimeError):
         return None
     try:
         return group[key]
-    except (KeyError, OSError, ValueError) as error:
+    except (KeyError, OSError, ValueError, RuntimeError) as error:  # RuntimeError: a loop of soft links
         detail = error.args[0] if error.args else type(error).__name__
         raise _fail(source, key, f"a readable HDF5 object, got a damaged object or a dangling link ({detail})") from None
 
@@ -473,7 +493,7 @@ def read_minari(path: str | os.PathLike, env_id: str | None = None) -> OfflineDa
             groups = _minari_groups(file, source)
             check_fits_in_memory(_minari_declared(groups, source), source)
             episodes = [_read_minari_episode(name, group, source) for name, group in groups]
-    except OSError as error:
+    except (OSError, RuntimeError) as error:  # RuntimeError: h5py's, for a loop of soft links
         raise DatasetError(f"{source}: expected an HDF5 file, could not read it (not HDF5, or truncated): {error}") from None
     _check_minari_totals(meta, episodes, meta_source)
     episodes = [episode for episode in episodes if len(episode["actions"]) > 0]
@@ -513,7 +533,8 @@ def _read_bytes(path: pathlib.Path) -> bytes:
 
 
 def _minari_groups(file: h5py.File, source: str) -> list[tuple[str, h5py.Group]]:
-    names = [name for name in file.keys() if name.startswith("episode_") and name[len("episode_"):].isdigit()]
+    names = [name for name in file.keys()
+             if name.startswith("episode_") and name[len("episode_"):].isascii() and name[len("episode_"):].isdigit()]
     names.sort(key=lambda name: int(name[len("episode_"):]))
     groups = []
     for name in names:
