@@ -323,6 +323,9 @@ def test_cli_make_info_list(tmp_path, capsys) -> None:
     assert table[7].split()[3:5] == ["mean", "yes"]  # hopper-medium-v5: the mean recipe, its policy file exists
     sampled = next(line for line in table if line.startswith("hopper-expert-sampled-v5")).split()
     assert sampled[3] == "sampled" and "recipes: mean:" in out
+    pixels = out.split("\n\n")[2].splitlines()  # the pixel ids, after the recipes
+    assert [line.split()[0] for line in pixels[1:]] == list(registry.PIXEL_DATASETS)
+    assert pixels[1].split()[1:3] == ["halfcheetah-random-v5", "32"]
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -11,7 +11,7 @@ from sb3_bisim.checks import printable
 from sb3_bisim.cli.common import Parser, UsageError, positive_int, seed
 from sb3_bisim.data import load_dataset
 from sb3_bisim.data.generate import make_dataset
-from sb3_bisim.data.registry import DATASETS, RECIPES, available, cached_path
+from sb3_bisim.data.registry import DATASETS, PIXEL_DATASETS, RECIPES, available, cached_path
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
@@ -22,6 +22,10 @@ def _cmd_list(args: argparse.Namespace) -> int:
         print(f"{dataset_id:36s} {spec.env_id:15s} {spec.level:14s} {recipe:8s} "
               f"{'yes' if available(dataset_id) else 'missing':9s} {cached if cached.exists() else '-'}")
     print(f"\nrecipes: {'; '.join(f'{name}: {text}' for name, text in RECIPES.items())}")
+    print(f"\n{'pixel id':36s} {'renders':28s} {'size':5s} cached")
+    for dataset_id, spec in PIXEL_DATASETS.items():
+        cached = cached_path(dataset_id)
+        print(f"{dataset_id:36s} {spec.state_id:28s} {spec.size:<5d} {cached if cached.exists() else '-'}")
     return 0
 
 
