@@ -116,3 +116,14 @@ def test_the_checker_sees_a_circle_and_a_layer_violation() -> None:
     tree = ast.parse("from sb3_bisim.data import load_dataset\nimport sb3_bisim.td3bc.td3bc\n")
     assert _package_imports(tree, {"sb3_bisim.data": tree, "sb3_bisim.td3bc.td3bc": tree}) == {
         "sb3_bisim.data", "sb3_bisim.td3bc.td3bc"}
+
+
+def test_no_module_imports_another_modules_private_names():
+    """A name starting with ``_`` is its module's own: importing it elsewhere ties two modules' insides together."""
+    found = []
+    for name, tree in _modules().items():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sb3_bisim"):
+                found += [f"{name}: {node.module}.{a.name}" for a in node.names
+                          if a.name.startswith("_") and not a.name.startswith("__")]
+    assert found == []

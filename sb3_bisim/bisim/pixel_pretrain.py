@@ -21,7 +21,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_bisim.bisim.objective import AUTO
-from sb3_bisim.bisim.pretrain import DATASET_PRETRAINERS, BisimPretrainer, _make_objective
+from sb3_bisim.bisim.pretrain import DATASET_PRETRAINERS, BisimPretrainer, make_objective
 from sb3_bisim.data.image_dataset import ImageDataset
 from sb3_bisim.data.loading import as_dataset
 from sb3_bisim.pixel_extractors import PixelBisimEncoder, random_shift
@@ -76,7 +76,7 @@ class PixelBisimPretrainer(BisimPretrainer):
                 raise ValueError(f"{dataset.source}: CURL on images: its two views are two random shifts, expected "
                                  f"objective_kwargs augmentation 'shift' and augmentation_pad > 0, got "
                                  f"{objective_kwargs['augmentation']!r} and {augmentation_pad}")
-        self.objective = _make_objective(dataset, objective, objective_kwargs, latent_dynamics, dict(
+        self.objective = make_objective(dataset, objective, objective_kwargs, latent_dynamics, dict(
             expectile=expectile, reward_scaling=reward_scaling, reward_scale=reward_scale, gamma=gamma, beta=beta,
             terminal_mask=terminal_mask, terminal_next_state="true"))
         self._init_settings(latent_dynamics, dynamics_target, batch_size, learning_rate, target_update, terminal_mask,

@@ -73,9 +73,16 @@ _BISIM_ONLY_DEFAULTS: dict[str, Any] = dict(expectile=None, reward_scaling=AUTO,
                                             terminal_mask=False, terminal_next_state="true")
 
 
-def _make_objective(dataset: OfflineDataset, objective: str, objective_kwargs: dict[str, Any] | None,
+def make_objective(dataset: OfflineDataset, objective: str, objective_kwargs: dict[str, Any] | None,
                     latent_dynamics: bool, bisim_arguments: dict[str, Any]) -> BisimObjective | RepresentationObjective:
-    """The objective's settings; ``ValueError`` for an argument the objective does not read."""
+    """The objective of a pretraining, from its name and settings; ``ValueError`` for a setting it does not read.
+
+    :param dataset: the dataset (its rewards give the reward scaling's statistics)
+    :param objective: ``"simsr"``, ``"mico"`` or a baseline's name
+    :param objective_kwargs: a baseline's settings
+    :param latent_dynamics: whether the pretraining learns the latent dynamics (bisimulation objectives only)
+    :param bisim_arguments: the bisimulation objectives' settings (expectile, reward scaling, gamma, ...)
+    """
     if objective in REPRESENTATION_OBJECTIVES:
         changed = sorted(k for k, v in bisim_arguments.items() if v != _BISIM_ONLY_DEFAULTS[k])
         if changed or latent_dynamics:
@@ -145,7 +152,7 @@ class BisimPretrainer:
         verbose: int = 0,
     ):
         self.dataset = dataset = as_dataset(dataset)
-        self.objective = _make_objective(dataset, objective, objective_kwargs, latent_dynamics, dict(
+        self.objective = make_objective(dataset, objective, objective_kwargs, latent_dynamics, dict(
             expectile=expectile, reward_scaling=reward_scaling, reward_scale=reward_scale, gamma=gamma, beta=beta,
             terminal_mask=terminal_mask, terminal_next_state=terminal_next_state))
         if getattr(self.objective, "augmentation", None) == "shift" and self.objective.name == "curl":

@@ -39,7 +39,7 @@ from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.image_dataset import ImageDataset
 from sb3_bisim.data.readers import read_d4rl_hdf5
 from sb3_bisim.data.registry import DATASETS, PIXEL_DATASETS, PixelSpec, data_dir, get_pixel_spec
-from sb3_bisim.data.writers import _metadata_json, _write_d4rl
+from sb3_bisim.data.writers import metadata_json, write_d4rl
 from sb3_bisim.errors import DatasetError, OutputExistsError
 from sb3_bisim.utils import write_file_atomically
 
@@ -262,7 +262,7 @@ def read_pixel_hdf5(path: str | os.PathLike, frame_stack: int = 3, env_id: str |
 
 def _write_pixel_file(tmp: pathlib.Path, states: OfflineDataset, own_metadata: dict[str, Any], spec: PixelSpec,
                       lighting: str, progress_bar: bool) -> None:
-    _write_d4rl(states, tmp, own_metadata)
+    write_d4rl(states, tmp, own_metadata)
     ends = states.episode_ends()
     n_frames = len(states) + int(ends.sum())
     with h5py.File(tmp, "a") as file:
@@ -328,7 +328,7 @@ def make_pixel_dataset(dataset_id: str, state_arrays: Callable[..., tuple[dict[s
         env_id=spec.env_id, ref_min_score=state_spec.ref_scores[0], ref_max_score=state_spec.ref_scores[1],
         action_low=-np.ones(act_dim, np.float32), action_high=np.ones(act_dim, np.float32),
         infos={"qpos": arrays["qpos"], "qvel": arrays["qvel"]}, metadata=meta, source=dataset_id)
-    own_metadata = _metadata_json(states, target)
+    own_metadata = metadata_json(states, target)
     try:
         return write_file_atomically(target, lambda tmp: _write_pixel_file(tmp, states, own_metadata, spec, lighting,
                                                                            progress_bar), overwrite=force)

@@ -72,10 +72,10 @@ def save_dataset(
         raise ValueError(f"{path}: format: expected 'd4rl' or 'minari', got {format!r}")
     if (path.exists() or path.is_symlink()) and not overwrite:
         raise OutputExistsError(f"{path}: already exists; pass overwrite=True to replace it")
-    own_metadata = _metadata_json(dataset, path)  # fails on unserialisable metadata before anything is written
+    own_metadata = metadata_json(dataset, path)  # fails on unserialisable metadata before anything is written
     try:
         if format == "d4rl":
-            write_file_atomically(path, lambda tmp: _write_d4rl(dataset, tmp, own_metadata), overwrite=overwrite)
+            write_file_atomically(path, lambda tmp: write_d4rl(dataset, tmp, own_metadata), overwrite=overwrite)
         else:
             write_folder_atomically(path, lambda tmp: _write_minari(dataset, tmp, path, own_metadata),
                                     overwrite=overwrite)
@@ -95,7 +95,13 @@ def _hdf5_file(path: pathlib.Path, **kwargs: Any) -> Iterator[h5py.File]:
 
 
 # --------------------------------------------------------------------------- metadata
-def _metadata_json(dataset: OfflineDataset, path: pathlib.Path) -> dict[str, Any]:
+def metadata_json(dataset: OfflineDataset, path: pathlib.Path) -> dict[str, Any]:
+    """Our metadata record of ``dataset`` (env id, reference scores, action bounds, free-form metadata), checked to
+    be JSON-serialisable before anything is written.
+
+    :param dataset: the dataset
+    :param path: the file it will be written to (named in the error)
+    """
     record = {
         "version": METADATA_VERSION,
         "env_id": dataset.env_id,
@@ -117,7 +123,13 @@ def _float_or_none(value: float | None) -> float | None:
 
 
 # --------------------------------------------------------------------------- D4RL HDF5
-def _write_d4rl(dataset: OfflineDataset, target: pathlib.Path, own_metadata: dict[str, Any]) -> None:
+def write_d4rl(dataset: OfflineDataset, target: pathlib.Path, own_metadata: dict[str, Any]) -> None:
+    """Write ``dataset`` in D4RL's HDF5 layout (``infos/<key>``, our record under ``metadata/sb3_bisim``) to ``target``.
+
+    :param dataset: the dataset
+    :param target: the file to write (a temporary name: :func:`save_dataset` moves it into place)
+    :param own_metadata: the record of :func:`metadata_json`
+    """
     with _hdf5_file(target) as file:
         file.create_dataset("observations", data=dataset.observations)
         file.create_dataset("actions", data=dataset.actions)

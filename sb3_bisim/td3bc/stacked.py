@@ -34,7 +34,7 @@ from torch import nn
 from sb3_bisim.data.dataset import OfflineDataset
 from sb3_bisim.data.loading import as_dataset
 from sb3_bisim.extractors import BisimEncoder
-from sb3_bisim.td3bc.td3bc import _CUDA_GRAPH_MODES, TD3BC, compile_options
+from sb3_bisim.td3bc.td3bc import CUDA_GRAPH_MODES, TD3BC, compile_options
 from sb3_bisim.utils import make_logger
 
 #: ``callback(step, models)``: see :func:`train_seeds`
@@ -229,7 +229,7 @@ class StackedTD3BC:
         if compile:
             options = compile_options(compile, self.device)
             critic_losses, actor_losses = th.compile(critic_losses, **options), th.compile(actor_losses, **options)
-            if options.get("mode") in _CUDA_GRAPH_MODES and self.device.type == "cuda":
+            if options.get("mode") in CUDA_GRAPH_MODES and self.device.type == "cuda":
                 keep = _detached_copy
         return critic_losses, actor_losses, keep
 

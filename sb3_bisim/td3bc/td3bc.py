@@ -572,7 +572,7 @@ class TD3BC(TD3):
         if self.compile:
             options = compile_options(self.compile, self.device)
             critic_loss_fn, actor_loss_fn = th.compile(critic_loss_fn, **options), th.compile(actor_loss_fn, **options)
-            if options.get("mode") in _CUDA_GRAPH_MODES and self.device.type == "cuda":
+            if options.get("mode") in CUDA_GRAPH_MODES and self.device.type == "cuda":
                 keep = _detached_copy
         self._update_fns[cached] = (critic_loss_fn, actor_loss_fn, keep)
         return self._update_fns[cached]
@@ -746,7 +746,7 @@ class TD3BC(TD3):
 
 
 #: ``torch.compile`` modes that capture CUDA graphs (their outputs are overwritten by the next replay)
-_CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
+CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
 
 
 #: the numeric settings of TD3BC and their ranges (keyword arguments of :func:`~sb3_bisim.checks.check_number`)
