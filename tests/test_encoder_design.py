@@ -31,6 +31,24 @@ def test_no_class_of_the_package_calls_another_constructor_than_its_parents():
     assert offenders == []
 
 
+#: classes whose constructor does not call its parent's yet: ImageDataset builds its frame stacks lazily, which
+#: OfflineDataset's dataclass constructor would turn into arrays (the redesign issue's item 2 is to merge them)
+NOT_YET = {"ImageDataset"}
+
+
+def test_every_constructor_of_a_subclass_calls_super():
+    missing = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ClassDef) or not node.bases or node.name in NOT_YET:
+                continue
+            for init in (f for f in node.body if isinstance(f, ast.FunctionDef) and f.name == "__init__"):
+                if not any(isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "__init__"
+                           for n in ast.walk(init)):
+                    missing.append(f"{path.relative_to(PACKAGE)}: {node.name}")
+    assert missing == []
+
+
 def test_both_encoders_are_base_encoders_and_neither_is_the_other():
     assert issubclass(BisimEncoder, BaseEncoder) and issubclass(PixelBisimEncoder, BaseEncoder)
     assert not issubclass(PixelBisimEncoder, BisimEncoder)

@@ -9,7 +9,7 @@ from sb3_bisim.bisim.dynamics import LatentDynamics, dynamics_loss
 from sb3_bisim.bisim.losses import expectile_loss, mico_loss, simsr_loss
 from sb3_bisim.bisim.objective import ALL_OBJECTIVES, BisimObjective, RepresentationObjective
 
-# registers the image pretrainer with pretrain_encoder (pretrain.DATASET_PRETRAINERS)
+# the image pretraining: pretrain_pixel_encoder (pretrain_encoder takes image datasets itself)
 from sb3_bisim.bisim.pixel_pretrain import PixelBisimPretrainer, pretrain_pixel_encoder
 from sb3_bisim.bisim.pretrain import BisimPretrainer, pretrain_encoder
 from sb3_bisim.bisim.representation_losses import curl_loss, driml_loss, homer_loss, inverse_loss

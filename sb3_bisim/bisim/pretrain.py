@@ -46,9 +46,11 @@ from sb3_bisim.bisim.representation_losses import (
 )
 from sb3_bisim.checks import check_finite_tensors, check_number
 from sb3_bisim.data.dataset import OfflineDataset
+from sb3_bisim.data.image_dataset import ImageDataset
 from sb3_bisim.data.loading import as_dataset
 from sb3_bisim.errors import ModelFileError, TrainingDivergedError
 from sb3_bisim.extractors import BisimEncoder
+from sb3_bisim.pixel_extractors import make_encoder, random_shift
 from sb3_bisim.utils import atomic_torch_save, make_logger
 
 _CHECKPOINT_FORMAT = "sb3_bisim.BisimPretrainer.checkpoint"
@@ -143,6 +145,7 @@ class BisimPretrainer:
         terminal_next_state: str = "true",
         latent_dynamics: bool = False,
         dynamics_target: str = "sample",
+        augmentation_pad: int = 4,
         objective_kwargs: dict[str, Any] | None = None,
         encoder_kwargs: dict[str, Any] | None = None,
         seed: int = 0,
@@ -152,16 +155,26 @@ class BisimPretrainer:
         verbose: int = 0,
     ):
         self.dataset = dataset = as_dataset(dataset)
+        self.images = isinstance(dataset, ImageDataset)
+        if self.images:
+            objective_kwargs = _image_objective_kwargs(dataset, objective, objective_kwargs, terminal_next_state,
+                                                       augmentation_pad)
         self.objective = make_objective(dataset, objective, objective_kwargs, latent_dynamics, dict(
             expectile=expectile, reward_scaling=reward_scaling, reward_scale=reward_scale, gamma=gamma, beta=beta,
             terminal_mask=terminal_mask, terminal_next_state=terminal_next_state))
-        if getattr(self.objective, "augmentation", None) == "shift" and self.objective.name == "curl":
+        if not self.images and getattr(self.objective, "augmentation", None) == "shift" and self.objective.name == "curl":
             raise ValueError(f"{dataset.source}: objective_kwargs: key 'augmentation': 'shift' (the random shift) is "
                              "CURL's augmentation of image datasets; on states use 'ras' or 'noise'")
         self._init_settings(latent_dynamics, dynamics_target, batch_size, learning_rate, target_update, terminal_mask,
                             terminal_next_state, seed, device, logger, log_dir, verbose)
+        self.augmentation_pad = int(augmentation_pad)
+        if self.images:
+            self._init_image_data(dataset, dict(encoder_kwargs or {}))
+        else:
+            self._init_state_data(dataset, dict(encoder_kwargs or {}))
 
-        encoder_kwargs = dict(encoder_kwargs or {})
+    def _init_state_data(self, dataset: OfflineDataset, encoder_kwargs: dict[str, Any]) -> None:
+        """A :class:`BisimEncoder` on the normalised states, and the whole dataset on the device as tensors."""
         if "obs_mean" not in encoder_kwargs and "obs_std" not in encoder_kwargs:
             # TD3+BC's state normalisation (eps 1e-3), inside the encoder so the policy sees the same features
             encoder_kwargs["obs_mean"], encoder_kwargs["obs_std"] = dataset.observation_stats(1e-3)
@@ -179,6 +192,18 @@ class BisimPretrainer:
         self.scaled_rewards = (self.objective.scale_rewards(rewards) if self.is_bisimulation else rewards).float()
         self.terminals = th.as_tensor(dataset.terminals, device=self.device)
         self.actions = th.as_tensor(dataset.actions.reshape(len(dataset), -1), **as_tensor)
+
+    def _init_image_data(self, dataset: ImageDataset, encoder_kwargs: dict[str, Any]) -> None:
+        """A :class:`~sb3_bisim.pixel_extractors.PixelBisimEncoder`, the per-row arrays on the device, and the frame
+        stacks gathered and random-shifted per batch (:class:`AugmentedStacks`; the true next states)."""
+        self._init_networks(lambda: make_encoder(dataset.observation_space, **encoder_kwargs))
+        self.observations = AugmentedStacks(dataset.observations, self.device, self.augmentation_pad, self.generator)
+        self.next_observations = AugmentedStacks(dataset.next_observations, self.device, self.augmentation_pad,
+                                                 self.generator)
+        rewards = th.as_tensor(dataset.rewards, device=self.device, dtype=th.float64)
+        self.scaled_rewards = (self.objective.scale_rewards(rewards) if self.is_bisimulation else rewards).float()
+        self.terminals = th.as_tensor(dataset.terminals, device=self.device)
+        self.actions = th.as_tensor(dataset.actions.reshape(len(dataset), -1), device=self.device, dtype=th.float32)
 
     def _init_settings(self, latent_dynamics: bool, dynamics_target: str, batch_size: int, learning_rate: float,
                        target_update: float, terminal_mask: bool, terminal_next_state: str, seed: int,
@@ -320,7 +345,10 @@ class BisimPretrainer:
         return normalized * std + mean  # back to raw states: the encoder normalises them itself
 
     def _curl_views(self, index: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """CURL's anchor and positive: two augmentations of rows ``index``'s states."""
+        """CURL's anchor and positive: two augmentations of rows ``index``'s states (of an image dataset: two
+        independent random shifts of its frame stacks)."""
+        if self.images:
+            return self.observations[index], self.observations[index]
         observations = self.observations[index]
         return self._augment(observations), self._augment(observations)
 
@@ -381,6 +409,8 @@ class BisimPretrainer:
             settings["latent_dynamics"] = True
         if self.dynamics_target != "sample":  # likewise for older checkpoints with dynamics
             settings["dynamics_target"] = self.dynamics_target
+        if self.images:
+            settings.update(augmentation_pad=self.augmentation_pad, frame_stack=self.dataset.frame_stack)
         return settings
 
     def save_checkpoint(self, path: str | os.PathLike) -> None:
@@ -517,6 +547,8 @@ class BisimPretrainer:
         if self.latent_dynamics:
             self.encoder.metadata["latent_dynamics"] = True
             self.encoder.metadata["dynamics_target"] = self.dynamics_target
+        if self.images:
+            self.encoder.metadata["augmentation_pad"] = self.augmentation_pad
         self.encoder.target_state_dict = None if self.target_encoder is None else {
             k: v.detach().clone() for k, v in self.target_encoder.state_dict().items()}
         return self.encoder
@@ -549,23 +581,42 @@ class BisimPretrainer:
         self.logger.dump(self.num_timesteps)
 
 
-#: pretrainers of other kinds of datasets, by dataset type: ``sb3_bisim.bisim.pixel_pretrain`` registers the image
-#: pretrainer here when it is imported (``sb3_bisim`` imports it), so that :func:`pretrain_encoder` takes image
-#: datasets without this module importing the pixel code (which builds on it)
-DATASET_PRETRAINERS: dict[type, type] = {}
+class AugmentedStacks:
+    """Stands in for a tensor of all observations: ``stacks[index]`` gathers the rows' frame stacks, moves them to the
+    device and random-shifts them (a float tensor in [0, 255]).
+
+    :param stacks: the dataset's :class:`~sb3_bisim.data.image_dataset.StackedFrames`
+    :param device: the device of the batches
+    :param pad: the random shift's pad (0: no augmentation)
+    :param generator: draws the shifts
+    """
+
+    def __init__(self, stacks: Any, device: th.device, pad: int, generator: th.Generator):
+        self.stacks, self.device, self.pad, self.generator = stacks, device, int(pad), generator
+
+    def __len__(self) -> int:
+        return len(self.stacks)
+
+    def __getitem__(self, index: th.Tensor) -> th.Tensor:
+        rows = index.detach().cpu().numpy() if isinstance(index, th.Tensor) else np.asarray(index)
+        batch = th.as_tensor(self.stacks[rows]).to(self.device)
+        return random_shift(batch.float(), self.pad, self.generator)
 
 
-def _pretrainer_for(dataset: OfflineDataset, terminal_next_state: str, objective_kwargs: dict[str, Any] | None,
-                    settings: dict[str, Any]) -> BisimPretrainer:
-    """The pretrainer of ``dataset``'s kind (:data:`DATASET_PRETRAINERS`; states by default)."""
-    cls = next((c for kind, c in DATASET_PRETRAINERS.items() if isinstance(dataset, kind)), None)
-    if cls is None:
-        return BisimPretrainer(dataset, terminal_next_state=terminal_next_state, objective_kwargs=objective_kwargs,
-                               **settings)
+def _image_objective_kwargs(dataset: ImageDataset, objective: str, objective_kwargs: dict[str, Any] | None,
+                            terminal_next_state: str, augmentation_pad: int) -> dict[str, Any] | None:
+    """An image dataset's checks, and CURL's two views there: two random shifts."""
     if terminal_next_state != "true":
-        raise ValueError(f"{dataset.source}: terminal_next_state: expected 'true' for an image dataset ({cls.__name__} "
-                         f"bootstraps through the true next states), got {terminal_next_state!r}")
-    return cls(dataset, objective_kwargs=objective_kwargs, **settings)
+        raise ValueError(f"{dataset.source}: terminal_next_state: expected 'true' for an image dataset (the image "
+                         f"pretraining bootstraps through the true next states), got {terminal_next_state!r}")
+    if objective != "curl":
+        return objective_kwargs
+    objective_kwargs = {"augmentation": "shift", **dict(objective_kwargs or {})}
+    if objective_kwargs["augmentation"] != "shift" or int(augmentation_pad) <= 0:
+        raise ValueError(f"{dataset.source}: CURL on images: its two views are two random shifts, expected "
+                         f"objective_kwargs augmentation 'shift' and augmentation_pad > 0, got "
+                         f"{objective_kwargs['augmentation']!r} and {augmentation_pad}")
+    return objective_kwargs
 
 
 def pretrain_encoder(
@@ -584,6 +635,7 @@ def pretrain_encoder(
     terminal_next_state: str = "true",
     latent_dynamics: bool = False,
     dynamics_target: str = "sample",
+    augmentation_pad: int = 4,
     objective_kwargs: dict[str, Any] | None = None,
     encoder_kwargs: dict[str, Any] | None = None,
     seed: int = 0,
@@ -640,6 +692,8 @@ def pretrain_encoder(
         default, the authors'), a drawn member's ``mu + sigma * eps``, or ``"mean"``, the member's ``mu`` (not the
         authors'). MICo's norm term takes in the sample's noise; on walker2d-medium that drove sigma to its bound and
         the features to diverge, which ``"mean"`` prevented (``benchmarks/mico_stability.py``)
+    :param augmentation_pad: image datasets only: the pad of DrQ's random shift of the frame stacks (4; 0 turns the
+        augmentation off, which CURL refuses: its two views are two shifts)
     :param objective_kwargs: settings of a baseline objective, fields of
         :class:`~sb3_bisim.bisim.objective.RepresentationObjective` (CURL's ``augmentation``, DRIML's
         ``score_dim``, HOMER's ``n_abstract_states``...)
@@ -660,11 +714,12 @@ def pretrain_encoder(
     :return: the trained online encoder, trainable, with ``metadata`` and the target weights (``encoder.save`` keeps
         both; ``BisimEncoder(space, pretrained=path)`` loads it frozen)
     """
-    settings = dict(objective=objective, expectile=expectile, reward_scaling=reward_scaling, reward_scale=reward_scale,
-                    gamma=gamma, batch_size=batch_size, learning_rate=learning_rate, target_update=target_update,
-                    beta=beta, terminal_mask=terminal_mask, latent_dynamics=latent_dynamics,
-                    dynamics_target=dynamics_target, encoder_kwargs=encoder_kwargs, seed=seed, device=device,
-                    logger=logger, log_dir=log_dir, verbose=verbose)
-    trainer = _pretrainer_for(as_dataset(dataset), terminal_next_state, objective_kwargs, settings)
+    trainer = BisimPretrainer(dataset, objective=objective, expectile=expectile, reward_scaling=reward_scaling,
+                              reward_scale=reward_scale, gamma=gamma, batch_size=batch_size, learning_rate=learning_rate,
+                              target_update=target_update, beta=beta, terminal_mask=terminal_mask,
+                              terminal_next_state=terminal_next_state, latent_dynamics=latent_dynamics,
+                              dynamics_target=dynamics_target, augmentation_pad=augmentation_pad,
+                              objective_kwargs=objective_kwargs, encoder_kwargs=encoder_kwargs, seed=seed,
+                              device=device, logger=logger, log_dir=log_dir, verbose=verbose)
     return trainer.learn(steps, callback=callback, progress_bar=progress_bar, log_interval=log_interval,
                          checkpoint_path=checkpoint_path, checkpoint_freq=checkpoint_freq)

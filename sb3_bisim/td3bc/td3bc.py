@@ -79,6 +79,7 @@ class DatasetSpacesEnv(gym.Env):
 
     def __init__(self, dataset: OfflineDataset, observation_space: gym.Space | None = None,
                  action_space: gym.Space | None = None):
+        super().__init__()
         # a loaded model keeps the spaces it was made with (e.g. an env's float64 Box): use those when given
         self.observation_space = observation_space or dataset.observation_space
         self.action_space = action_space or dataset.action_space
