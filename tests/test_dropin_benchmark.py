@@ -163,3 +163,19 @@ def test_unknown_experiments_and_variants_are_refused(capsys):
     assert dropin.main(["--dry-run", "--experiments", "sac", "--variants", "td3_scratch"]) == 2
     assert "--variants" in capsys.readouterr().err
     assert [c.name for c in dropin.plan(["sac"], ["frozen"], [2, 0])] == ["sac/frozen/seed2", "sac/frozen/seed0"]
+
+
+def test_the_sac_section_names_the_behaviour_runs_score_at_the_cells_last_step(tmp_path):
+    log = tmp_path / "hopper.json"
+    log.write_text(json.dumps({"eval_log": {"step": [10000, 20000, 30000], "mean_return": [17.5, 291.3, 270.4],
+                                            "normalized_score": [1.2, 9.6, 8.9]}}))
+    cells = [{"settings": {"steps": 25000}}, {"settings": {"steps": 20000}}]
+    (line,) = dropin._reference_lines(cells, log)
+    assert "scored 9.6 (return 291.3) at 20000 steps" in line  # the last logged step not beyond 25000
+    assert dropin._reference_lines([{"settings": {"steps": 5000}}], log) == []  # no logged step that early
+    assert dropin._reference_lines(cells, tmp_path / "missing.json") == []
+    log.write_text(json.dumps({"medium": {}}))
+    assert dropin._reference_lines(cells, log) == []
+    # the committed log of the package's SAC run is the one the report reads
+    ref = dropin.behaviour_reference()
+    assert ref is not None and ref["steps"][0] == 10000 and len(ref["steps"]) == len(ref["score_mean"])

@@ -98,6 +98,9 @@ DEFAULT_WORK = pathlib.Path("~/.sb3_bisim/dropin_work")
 ENV_ID = "Hopper-v5"
 PRETRAIN_DATASET = "hopper-medium-replay-v5"
 OFFLINE_DATASET = "hopper-medium-v5"
+#: the package's own SB3 SAC run on Hopper-v5 (``tools/train_behaviour.py``: SB3's SAC, 256-256, ``learning_starts``
+#: 10k, 10 deterministic episodes every 10k steps, seed 0), whose evaluation log the report shows beside ``scratch``
+BEHAVIOUR_RUN = RESULTS / "behaviour" / "hopper.json"
 #: the paper's SimSR+RS+EBS pretraining: VARIANTS["simsr_rs_ebs"].pretrain of sb3_bisim/variants.py (read at commit
 #: ddaedeb; written here as a literal so that this script does not depend on where that table lives)
 SIMSR_RS_EBS: dict[str, Any] = {"objective": "simsr", "expectile": 0.6, "reward_scaling": "minmax", "reward_scale": None}
@@ -714,6 +717,9 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
                              f"{_mean_std([area(r['curve']) for r in rs])} | "
                              f"{np.mean([r['wall_s'] for r in rs]) / 60:.1f} |")
         lines.append("")
+        reference = _reference_lines(group)
+        if reference:
+            lines += [*reference, ""]
     if any(by["offline_to_online"].values()):
         group = [r for rs in by["offline_to_online"].values() for r in rs]
         lines += ["## Offline to online: TD3BC then TD3, against TD3 from scratch", "", _settings_line(group) + ".", "",
@@ -737,6 +743,33 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
     md.write_text("\n".join(lines))
     plot_curves(by, report_dir / "curves.png")
     return md
+
+
+def behaviour_reference(path: pathlib.Path = BEHAVIOUR_RUN) -> dict[str, list[float]] | None:
+    """The SAC behaviour run's evaluation log (``steps``, ``return_mean``, ``score_mean``), or ``None`` where the file
+    is missing or holds no such log."""
+    try:
+        log = json.loads(path.read_text())["eval_log"]
+        return {"steps": [float(s) for s in log["step"]], "return_mean": [float(r) for r in log["mean_return"]],
+                "score_mean": [float(s) for s in log["normalized_score"]]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _reference_lines(records: list[dict[str, Any]], path: pathlib.Path = BEHAVIOUR_RUN) -> list[str]:
+    """A paragraph: the behaviour run's score at the SAC cells' last step (the last logged step not beyond it)."""
+    ref = behaviour_reference(path)
+    if ref is None or not records:
+        return []
+    last = max(float(r["settings"]["steps"]) for r in records)
+    at = [i for i, s in enumerate(ref["steps"]) if s <= last]
+    if not at:
+        return []
+    i = at[-1]
+    return [f"For reference, the package's own SB3 SAC run on Hopper-v5 (`tools/train_behaviour.py`, the run that "
+            "made hopper's behaviour policies: SB3's SAC, 256-256, `learning_starts` 10k, seed 0, one run; its log in "
+            f"`{_shown(path)}`) scored {ref['score_mean'][i]:.1f} (return {ref['return_mean'][i]:.1f}) at "
+            f"{int(ref['steps'][i])} steps; the curves show it dashed."]
 
 
 def _shown(path: pathlib.Path) -> str:
@@ -765,6 +798,14 @@ def plot_curves(by: dict[str, dict[str, list[dict[str, Any]]]], path: pathlib.Pa
             mean, std = values.mean(axis=0), values.std(axis=0, ddof=1) if len(same) > 1 else np.zeros(len(steps))
             ax.plot(steps, mean, label=f"{variant} (n={len(same)})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ref = behaviour_reference() if experiment == "sac" else None
+        keep: list[int] = []
+        if ref is not None:
+            last = max(_values(r["curve"])[0][-1] for rs in by[experiment].values() for r in rs)
+            keep = [i for i, s in enumerate(ref["steps"]) if s <= last]
+        if ref is not None and keep:
+            ax.plot([ref["steps"][i] for i in keep], [ref["score_mean"][i] for i in keep], "k--", linewidth=1,
+                    label="SAC behaviour run (seed 0)")
         ax.set_title({"sac": "SAC on Hopper-v5", "offline_to_online": "offline to online (TD3) on Hopper-v5"}[experiment])
         ax.set_xlabel("env steps (online)")
         ax.set_ylabel("normalised score")
