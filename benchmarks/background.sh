@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The long sweeps in the background on one machine, resumable across sessions: a session's processes end with it, and
-# a new session may start on a bare machine. The first six protocols (paper12, ablations, representations,
-# normalized, controls, horizon) are complete; the queues now run recipe and then authors (the paper's scale).
+# a new session may start on a bare machine. The first seven protocols (paper12, ablations, representations,
+# normalized, controls, horizon, recipe) are complete; the queues now run the drop-in example (issue 46) and then
+# authors (the paper's scale).
 #
 #   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; 1.6 min when bare)
 #   bash benchmarks/background.sh start [WORKERS]  # WORKERS (default 2) sweep workers + the commit loop, detached
@@ -43,8 +44,9 @@ DROPIN_WT="$WORK/dropin-wt"
 DROPIN_OUT="$MAIN/benchmarks/results/dropin/cells"
 # every protocol the background sweeps ran or run, in the order the status and the commits list them
 PROTOCOLS="paper12 ablations representations normalized controls horizon recipe authors"
-# the protocols the queues run now: their reports are rebuilt by the commit loop (the others' are final)
-ACTIVE="recipe authors"
+# the protocols the queues run now: their reports are rebuilt by the commit loop (the others' are final; recipe's
+# since 040ca3d, its plots with them)
+ACTIVE="authors"
 # one sweep per line: protocol, and where only some of its cells are this queue's, the variants, datasets and seeds
 # ("-": the protocol's own)
 # (those six protocols are complete; their queue lines are in the history, 178d660)

@@ -200,7 +200,7 @@ def test_background_commit_holds_exactly_the_cells_its_report_counts(tmp_path: P
     repo = tmp_path / "main"
     (repo / "benchmarks").mkdir(parents=True)
     (repo / "benchmarks" / "background.sh").write_text((ROOT / "benchmarks" / "background.sh").read_text())
-    cells = repo / "benchmarks" / "results" / "sweep" / "recipe" / "hopper-medium-sampled-v5" / "td3bc"
+    cells = repo / "benchmarks" / "results" / "sweep" / "authors" / "hopper-medium-sampled-v5" / "td3bc"
     cells.mkdir(parents=True)
     (cells / "seed0.json").write_text("{}\n")
     late = tmp_path / "late"
@@ -230,6 +230,6 @@ def test_background_commit_holds_exactly_the_cells_its_report_counts(tmp_path: P
 
     tree = subprocess.run(["git", "-C", str(repo), "ls-tree", "-r", "--name-only", "HEAD"], capture_output=True,
                           text=True, check=True).stdout.split()
-    held = sorted("./" + p.split("sweep/recipe/")[1] for p in tree if "sweep/recipe/" in p)
+    held = sorted("./" + p.split("sweep/authors/")[1] for p in tree if "sweep/authors/" in p)
     assert held == ["./hopper-medium-sampled-v5/td3bc/seed0.json", "./hopper-medium-sampled-v5/td3bc/seed1.json"]
-    assert committed("benchmarks/results/recipe/report.md").split() == held
+    assert committed("benchmarks/results/authors/report.md").split() == held
