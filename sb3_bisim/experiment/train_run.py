@@ -17,7 +17,7 @@ from sb3_bisim.checks import check_finite_tensors
 from sb3_bisim.data import OfflineDataset, load_dataset
 from sb3_bisim.data.image_dataset import ImageDataset
 from sb3_bisim.drqbc import DrQBC
-from sb3_bisim.encoders import BisimEncoder, PixelBisimEncoder, read_encoder_file
+from sb3_bisim.encoders import BisimEncoder, PixelBisimEncoder
 from sb3_bisim.errors import ModelFileError
 from sb3_bisim.experiment.checkpoints import TrainCheckpoint, read_resume_state, saved_seconds, saved_steps
 from sb3_bisim.experiment.configs import TrainConfig, check_batch_fits
@@ -91,8 +91,6 @@ def run_train(config: TrainConfig, out: str | os.PathLike, *, dataset: OfflineDa
     check_batch_fits(config.td3bc.get("batch_size", 256), dataset, f"{config.algo.upper()}: batch_size")
     if config.pretrain is not None:
         check_batch_fits(config.pretrain.get("batch_size", 256), dataset, "pretraining: batch_size", pairs=True)
-    if config.encoder is not None and config.algo == "td3bc":
-        read_encoder_file(config.encoder)  # a bad encoder file (NaN weights, a bad config) fails before any folder
     config = dataclasses.replace(config, env_id=env_id)  # run.json names the env (``sb3-bisim evaluate`` reads it)
     with run_folder(out, TRAIN_RUN, config, force) as (folder, resume):
         encoder, curves, pretrain_timing = _encoder_stage(config, folder, dataset, resume, progress_bar, verbose)
@@ -130,7 +128,7 @@ def _check_algo(config: TrainConfig, dataset: OfflineDataset) -> None:
         kind = "an image dataset" if images else "a state dataset"
         raise ValueError(f"{dataset.source}: algo {config.algo!r} cannot train on {kind}; expected algo "
                          f"{'drqbc' if images else 'td3bc'}")
-    if config.encoder is not None:  # a bad file or shape fails in one line
+    if config.encoder is not None:  # a bad file (NaN weights, a bad config) or shape fails here, before any folder
         (PixelBisimEncoder if images else BisimEncoder)(dataset.observation_space, pretrained=config.encoder)
 
 
