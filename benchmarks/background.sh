@@ -5,8 +5,11 @@
 # authors (the paper's scale).
 #
 #   bash benchmarks/background.sh setup            # venvs, d3rlpy's venv, worktrees (idempotent; 1.6 min when bare)
-#   bash benchmarks/background.sh start [WORKERS]  # WORKERS (default 2) sweep workers + the commit loop, detached
-#                                                  # (runs setup first where the venvs or worktrees are missing)
+#   bash benchmarks/background.sh start [WORKERS] [--for MINUTES]
+#                                                  # WORKERS (default 2) sweep workers + the commit loop, detached
+#                                                  # (runs setup first where the venvs or worktrees are missing);
+#                                                  # --for: the session's deadline, MINUTES from now (see below)
+#   bash benchmarks/background.sh worker K         # one more worker (K = 1 or 2), in the foreground
 #   bash benchmarks/background.sh stop             # end them (a running cell resumes from its checkpoint next time)
 #   bash benchmarks/background.sh pause|resume     # SIGSTOP / SIGCONT the workers (for a benchmark on quiet cores)
 #   bash benchmarks/background.sh status           # processes, the last finished cells, counts per protocol
@@ -23,6 +26,11 @@
 # protocol can take from another (--reuse-only), regenerates the reports without plots and commits the finished
 # cells the reports counted, by pathspec, under the lock /tmp/git.lock (take the same lock for a commit of your own
 # while it runs).
+# A session's processes end with it and a new session starts on a bare machine, so a cell still running at the end
+# is lost whole, checkpoint and all. With a deadline (start --for MINUTES writes it to $LOGS/deadline; a worker started
+# later reads the same file), a worker runs one cell at a time and only cells whose estimate fits in the minutes left
+# (python -m benchmarks.sweep.fit; the drop-in example's cells by its --dry-run estimates), and stops when none fits.
+# Without one it runs each queue line whole, as before.
 # Datasets are generated on first use into $SB3_BISIM_DATA (default ~/.sb3_bisim/datasets) with mujoco 4.0.1, the
 # version the committed cells record; a file made on another CPU still has other bytes (rounding), which the
 # dataset cards keep apart (benchmarks.sweep.datasets.record_dataset).
@@ -88,14 +96,49 @@ worker() {  # worker K: its queue, one sweep after another, from its worktree at
     read -r protocol variants datasets seeds <<<"$line"
     [ "$variants" = "-" ] && variants=""
     [ "$datasets" = "-" ] && datasets=""
-    if [ "$protocol" = "dropin" ]; then run_dropin "$k"; continue; fi
+    if [ "$protocol" = "dropin" ]; then
+      if [ -s "$LOGS/deadline" ]; then run_dropin_fitted "$k"; else run_dropin "$k"; fi
+      continue
+    fi
+    if [ -s "$LOGS/deadline" ]; then
+      # a queue line limited to some variants or datasets has no fitted form: it runs whole
+      if [ -z "$variants" ] && [ -z "$datasets" ]; then run_fitted "$k" "$protocol" "$seeds"; continue; fi
+    fi
     echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$wt" rev-parse --short HEAD): $protocol ${variants:-} ${datasets:-}" \
       "${seeds:+seeds $seeds}"
-    (cd "$wt" && OMP_NUM_THREADS=1 PYTHONPATH="$wt" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$protocol" \
-      ${variants:+--variants "$variants"} ${datasets:+--datasets "$datasets"} ${seeds:+--seeds "$seeds"} \
-      --out "$OUT" --nice 19 --d3rlpy-python "$D3RLPY/bin/python") || true
+    run_sweep "$k" "$protocol" "$variants" "$datasets" "$seeds"
   done
   echo "=== $(date -u +%FT%TZ) worker $k: queue done"
+}
+
+run_sweep() {  # K PROTOCOL VARIANTS DATASETS SEEDS (empty: the protocol's): the sweep from worker K's worktree
+  local wt="$WORK/sweep-wt$1"
+  (cd "$wt" && OMP_NUM_THREADS=1 PYTHONPATH="$wt" nice -n 19 "$PY" benchmarks/sweep.py --protocol "$2" \
+    ${3:+--variants "$3"} ${4:+--datasets "$4"} ${5:+--seeds "$5"} \
+    --out "$OUT" --nice 19 --d3rlpy-python "$D3RLPY/bin/python") || true
+}
+
+minutes_left() {  # whole minutes until the deadline in $LOGS/deadline (epoch seconds; negative once past)
+  echo $(( ($(cat "$LOGS/deadline") - $(date +%s)) / 60 ))
+}
+
+run_fitted() {  # K PROTOCOL SEEDS: one cell at a time, each one whose estimate fits before the deadline
+  local k="$1" protocol="$2" seeds="$3" left pick d v s m tried=()
+  while true; do
+    left="$(minutes_left)"
+    pick="$(cd "$MAIN" && PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" -m benchmarks.sweep.fit \
+      --protocol "$protocol" ${seeds:+--seeds "$seeds"} --out "$OUT" --minutes "$left" --exclude "${tried[@]}")" || {
+      echo "=== $(date -u +%FT%TZ) worker $k: benchmarks.sweep.fit failed"; return 0; }
+    if [ -z "$pick" ]; then
+      echo "=== $(date -u +%FT%TZ) worker $k: no $protocol cell${seeds:+ of seeds $seeds} fits in the $left min left"
+      return 0
+    fi
+    read -r d v s m <<<"$pick"
+    tried+=("$d/$v/seed$s")  # once each: a cell that fails or is taken by the other worker is not picked again
+    echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$WORK/sweep-wt$k" rev-parse --short HEAD): $protocol $d $v" \
+      "seed $s (~$m min, $left left)"
+    run_sweep "$k" "$protocol" "$v" "$d" "$s"
+  done
 }
 
 run_dropin() {  # the drop-in example's cells left, from its worktree at $DROPIN_REF (resumable: finished cells skipped)
@@ -105,6 +148,28 @@ run_dropin() {  # the drop-in example's cells left, from its worktree at $DROPIN
   echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$DROPIN_WT" rev-parse --short HEAD): dropin"
   (cd "$DROPIN_WT" && OMP_NUM_THREADS=1 PYTHONPATH="$DROPIN_WT" nice -n 19 "$PY" -m benchmarks.probes.dropin \
     --out "$DROPIN_OUT" --work "$WORK/dropin-work" --threads 1) || true
+}
+
+run_dropin_fitted() {  # worker K: the drop-in cells one at a time, each one whose --dry-run estimate fits before the deadline
+  local k="$1" left pick name m tried=" " e v s
+  if [ -z "$DROPIN_REF" ] || [ ! -d "$DROPIN_WT" ]; then echo "=== worker $k: no dropin worktree (setup)"; return 0; fi
+  git -C "$DROPIN_WT" checkout --quiet --detach "$DROPIN_REF"
+  while true; do
+    left="$(minutes_left)"
+    # the dry run's lines "  EXPERIMENT/VARIANT/seedK   H core-h (M min)": the first not tried whose M fits
+    pick="$(cd "$DROPIN_WT" && PYTHONPATH="$DROPIN_WT" OMP_NUM_THREADS=1 nice -n 19 "$PY" -m benchmarks.probes.dropin \
+      --out "$DROPIN_OUT" --work "$WORK/dropin-work" --dry-run 2>/dev/null |
+      awk -v left="$left" -v tried="$tried" '$3 == "core-h" && $1 ~ /\/seed[0-9]+$/ {
+        m = substr($4, 2) + 0; if (m <= left && index(tried, " " $1 " ") == 0) { print $1, m; exit } }')"
+    if [ -z "$pick" ]; then echo "=== $(date -u +%FT%TZ) worker $k: no dropin cell fits in the $left min left"; return 0; fi
+    read -r name m <<<"$pick"
+    tried+="$name "
+    IFS=/ read -r e v s <<<"$name"
+    echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$DROPIN_WT" rev-parse --short HEAD): dropin $name (~$m min, $left left)"
+    (cd "$DROPIN_WT" && OMP_NUM_THREADS=1 PYTHONPATH="$DROPIN_WT" nice -n 19 "$PY" -m benchmarks.probes.dropin \
+      --out "$DROPIN_OUT" --work "$WORK/dropin-work" --threads 1 --experiments "$e" --variants "$v" \
+      --seeds "${s#seed}") || true
+  done
 }
 
 counts() {  # "paper12 45/204, ..." from the cells on disk
@@ -216,11 +281,25 @@ commit_loop() {
 pids() { pgrep -f "benchmarks/background.sh (worker|commit_loop)" || true; }
 
 start() {
-  local workers="${1:-2}" k
+  local workers=2 minutes="" k
+  while [ $# -gt 0 ]; do
+    case "$1" in
+      --for) minutes="${2:-}"; shift 2 || { echo "--for: expected MINUTES" >&2; exit 2; } ;;
+      [0-9]*) workers="$1"; shift ;;
+      *) echo "start: unknown argument $1 (expected [WORKERS] [--for MINUTES])" >&2; exit 2 ;;
+    esac
+  done
+  if [ -n "$minutes" ] && ! [[ "$minutes" =~ ^[0-9]+$ ]]; then echo "--for: expected whole minutes, got $minutes" >&2; exit 2; fi
   if [ -n "$(pids)" ]; then echo "already running: $(pids | tr '\n' ' ')" >&2; exit 2; fi
   # a bare machine (a new session's): set up first
   if [ ! -x "$PY" ] || [ ! -x "$D3RLPY/bin/python" ] || [ ! -d "$WORK/sweep-wt$workers" ]; then setup; fi
   mkdir -p "$LOGS"
+  if [ -n "$minutes" ]; then
+    echo $(( $(date +%s) + minutes * 60 )) >"$LOGS/deadline"
+    echo "deadline: $(date -u -d "@$(cat "$LOGS/deadline")" +%FT%TZ) (cells that would not finish by then do not start)"
+  else
+    rm -f "$LOGS/deadline"
+  fi
   for k in $(seq 1 "$workers"); do
     setsid nohup bash "$MAIN/benchmarks/background.sh" worker "$k" >>"$LOGS/worker$k.log" 2>&1 </dev/null &
   done
@@ -290,7 +369,7 @@ main() {
     worker) worker "$@" ;;
     commit_loop) commit_loop ;;
     commit) commit_once ;;
-    *) echo "unknown command $cmd (setup, start [workers], stop, pause, resume, status, estimate, status-file [file], commit)" >&2; exit 2 ;;
+    *) echo "unknown command $cmd (setup, start [workers] [--for minutes], worker K, stop, pause, resume, status, estimate, status-file [file], commit)" >&2; exit 2 ;;
   esac
 }
 

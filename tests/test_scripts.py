@@ -194,6 +194,46 @@ def test_background_worker_runs_its_queue_lines_with_their_variants_datasets_and
                           text=True, check=True).stdout.strip() == ref
 
 
+def test_background_worker_with_a_deadline_runs_only_the_cells_that_fit_one_at_a_time(tmp_path: Path) -> None:
+    # a deadline an hour away; the stand-in python answers benchmarks.sweep.fit with one authors cell of seed 0, once
+    # (later asks get nothing), and records every call
+    calls = tmp_path / "calls.txt"
+    fake = tmp_path / "sweepvenv" / "bin" / "python"
+    fake.parent.mkdir(parents=True)
+    fake.write_text(f"#!/bin/sh\necho \"$*\" >> {calls}\n"
+                    'case "$*" in *benchmarks.sweep.fit*"--protocol authors --seeds 0 "*)\n'
+                    f'  if [ ! -e {tmp_path}/picked ]; then touch {tmp_path}/picked; '
+                    'echo "hopper-medium-sampled-v5 td3bc 0 50.0"; fi ;;\nesac\n')
+    fake.chmod(0o755)
+    (tmp_path / "sweep-logs").mkdir()
+    (tmp_path / "sweep-logs" / "deadline").write_text(f"{int(time.time()) + 3600}\n")
+    subprocess.run(["git", "clone", "--quiet", "--shared", "--no-checkout", str(ROOT), str(tmp_path / "sweep-wt1")],
+                   check=True)
+    result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "worker", "1"], capture_output=True,
+                            text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
+    assert result.returncode == 0, result.stderr
+    lines = calls.read_text().splitlines()
+    sweeps = [line.split(" --out ")[0] for line in lines if "benchmarks/sweep.py" in line]
+    assert sweeps == ["benchmarks/sweep.py --protocol authors --variants td3bc --datasets hopper-medium-sampled-v5 "
+                      "--seeds 0"]
+    fits = [line for line in lines if "benchmarks.sweep.fit" in line]
+    # recipe, authors seed 0 twice (the second time without the cell it ran), authors seeds 1,2
+    assert [f.split(" --protocol ")[1].split(" --out ")[0] for f in fits] == ["recipe", "authors --seeds 0",
+                                                                             "authors --seeds 0", "authors --seeds 1,2"]
+    assert fits[2].endswith("--exclude hopper-medium-sampled-v5/td3bc/seed0")
+    minutes = [float(f.split(" --minutes ")[1].split()[0]) for f in fits]
+    assert all(58 <= m <= 60 for m in minutes)
+    assert "fits in the" in result.stdout and "(~50.0 min," in result.stdout
+
+
+def test_background_start_refuses_a_deadline_that_is_not_whole_minutes() -> None:
+    for args in (["--for", "1.5h"], ["--for"], ["--until", "14:00"]):
+        result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "start", *args],
+                                capture_output=True, text=True)
+        assert result.returncode == 2, args
+        assert "--for" in result.stderr or "unknown argument" in result.stderr
+
+
 def test_background_commit_holds_exactly_the_cells_its_report_counts(tmp_path: Path) -> None:
     # a repository with background.sh and one finished cell; the stand-in python's report lists the cells it finds,
     # and a second cell finishes just after the first report read the folder (a worker, mid-commit)

@@ -1,0 +1,131 @@
+"""The next cell of a sweep that finishes before a deadline: for background workers whose session ends.
+
+A session's processes end with it, and a new session may start on a bare machine, so a cell cut off by the end
+of a session is lost whole, checkpoint and all (the checkpoints are not committed). This picks, among a protocol's
+cells of some seeds that are not finished and not running in another live process, one whose estimated minutes fit
+in the minutes left: a cell whose shared encoder is already pretrained on this disk first (its siblings' pretraining
+is otherwise lost with the session), then the plan's order (seed first, as the sweep runs them).
+
+A cell's estimate is the sweep's own (``--dry-run``'s :func:`~benchmarks.sweep.cost.estimate_cost`, from the finished
+cells' seconds per step, or the protocol's measured seconds per step before it has any), without its pretraining
+when the encoder it shares is on disk, times ``margin`` (the workers run at nice 19, slower while other work runs).
+
+    python -m benchmarks.sweep.fit --protocol authors --seeds 0 --minutes 150 [--exclude DATASET/VARIANT/SEED ...]
+        # prints "DATASET VARIANT SEED MINUTES" of the cell to run next, or nothing when none fits
+    python -m benchmarks.sweep.fit --protocol authors --list   # every cell left, its estimate and its state
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+from collections.abc import Sequence
+
+from benchmarks.paths import SWEEP_RESULTS
+from benchmarks.sweep.backends import shared_pretraining_folder, train_config
+from benchmarks.sweep.cells import Cell, claim_path, is_finished
+from benchmarks.sweep.cost import estimate_cost
+from benchmarks.sweep.plan import plan
+from benchmarks.sweep.protocols import PROTOCOLS, Protocol
+from sb3_bisim.experiment.pretrain_run import finished_pretrain
+from sb3_bisim.files import pid_alive
+
+#: the default factor on a cell's estimate
+MARGIN = 1.15
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """A cell left: its estimated minutes (with the margin) and its state."""
+
+    cell: Cell
+    minutes: float
+    encoder_ready: bool
+    running: bool
+
+    @property
+    def name(self) -> str:
+        return f"{self.cell.dataset}/{self.cell.variant}/seed{self.cell.seed}"
+
+
+def _running(cell: Cell) -> bool:
+    """Whether a live process on this host holds the cell's claim (a claim of another host counts as live)."""
+    try:
+        holder = json.loads(claim_path(cell).read_text())
+    except (OSError, ValueError):
+        return False
+    pid = holder.get("pid") if isinstance(holder, dict) else None
+    return not isinstance(pid, int) or pid_alive(pid)
+
+
+def _encoder_ready(cell: Cell) -> bool:
+    """Whether the encoder that ``cell`` shares with its siblings is pretrained on this disk (False: none to share)."""
+    pretrain = train_config(cell).pretrain
+    if not cell.protocol.share_pretraining or pretrain is None:
+        return False
+    return finished_pretrain(shared_pretraining_folder(cell, pretrain)) is not None
+
+
+def candidates(protocol: Protocol, seeds: Sequence[int], out_root: str | pathlib.Path,
+               margin: float = MARGIN) -> list[Candidate]:
+    """The cells of ``seeds`` not finished yet, in the plan's order, each with its estimate."""
+    cells = plan(protocol, protocol.datasets, None, seeds, {d: d for d in protocol.datasets}, out_root)
+    hours: dict[tuple[str, bool], float] = {}  # the estimate depends on the variant and the pretraining only
+    out = []
+    for cell in cells:
+        if is_finished(cell.path):
+            continue
+        ready = _encoder_ready(cell)
+        if (cell.variant, ready) not in hours:
+            # without its pretraining where the encoder it shares is on disk
+            costed = dataclasses.replace(cell, protocol=dataclasses.replace(protocol, pretrain_steps=0)) if ready else cell
+            hours[cell.variant, ready] = estimate_cost([costed], out_root)[0]
+        out.append(Candidate(cell, hours[cell.variant, ready] * 60.0 * margin, ready, _running(cell)))
+    return out
+
+
+def next_cell(protocol: Protocol, seeds: Sequence[int], out_root: str | pathlib.Path, minutes_left: float,
+              exclude: Sequence[str] = (), margin: float = MARGIN) -> Candidate | None:
+    """The cell to run next within ``minutes_left`` (None when none fits): not finished, not running, not in
+    ``exclude`` (``dataset/variant/seed<k>`` names); one whose shared encoder is on disk first, then the plan's order.
+    A cell without an estimate (no finished cell and no measured seconds per step) never fits."""
+    free = [c for c in candidates(protocol, seeds, out_root, margin) if not c.running and c.name not in exclude
+            and c.minutes == c.minutes and c.minutes <= minutes_left]
+    free.sort(key=lambda c: not c.encoder_ready)  # stable: the plan's order within each group
+    return free[0] if free else None
+
+
+def _ints(text: str) -> list[int]:
+    return [int(s) for s in text.split(",") if s.strip()]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--protocol", required=True, choices=sorted(PROTOCOLS))
+    parser.add_argument("--seeds", type=_ints, default=None, help="comma-separated (the protocol's)")
+    parser.add_argument("--out", type=pathlib.Path, default=SWEEP_RESULTS, help="the sweep's results root")
+    parser.add_argument("--minutes", type=float, default=None, help="minutes left before the deadline")
+    parser.add_argument("--exclude", nargs="*", default=[], help="cells not to pick (DATASET/VARIANT/seedK)")
+    parser.add_argument("--margin", type=float, default=MARGIN, help=f"factor on each estimate ({MARGIN})")
+    parser.add_argument("--list", action="store_true", help="list every cell left with its estimate")
+    args = parser.parse_args(argv)
+    protocol = PROTOCOLS[args.protocol]
+    seeds = args.seeds if args.seeds is not None else list(protocol.seeds)
+    if args.list:
+        for c in candidates(protocol, seeds, args.out, args.margin):
+            state = "running" if c.running else "encoder on disk" if c.encoder_ready else ""
+            print(f"{c.name:<55} {c.minutes:6.1f} min  {state}")
+        return 0
+    if args.minutes is None:
+        parser.error("--minutes is required (or --list)")
+    chosen = next_cell(protocol, seeds, args.out, args.minutes, args.exclude, args.margin)
+    if chosen is not None:
+        print(f"{chosen.cell.dataset} {chosen.cell.variant} {chosen.cell.seed} {chosen.minutes:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
