@@ -318,7 +318,12 @@ stop() {
 signal_workers() { pkill "-$1" -f "benchmarks/sweep.py|benchmarks.probes.dropin|multiprocessing.spawn|d3rlpy_runner.py" || true; }
 
 status() {
-  echo "processes:"; pgrep -af "background.sh|benchmarks/sweep.py" | grep -v pgrep || echo "  none"
+  if [ -s "$LOGS/deadline" ]; then
+    echo "deadline: $(date -u -d "@$(cat "$LOGS/deadline")" +%FT%TZ) ($(minutes_left) min left; no cell starts that would end later)"
+  else
+    echo "deadline: none (each queue line runs whole)"
+  fi
+  echo "processes:"; pgrep -af "background.sh|benchmarks/sweep.py|benchmarks.probes.dropin" | grep -v pgrep || echo "  none"
   echo "running cells (a claim whose process is alive):"
   local claim pid
   while IFS= read -r claim; do
