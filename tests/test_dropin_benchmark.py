@@ -133,6 +133,9 @@ def test_the_report_has_one_row_per_variant_and_the_curves(run):
     assert all(" | 1 (0) | " in r for r in rows)  # one seed, shown
     record = _record(cfg, "sac/frozen/seed0")
     assert f"| {record['curve']['score_mean'][-1]:.1f} |" in rows[1]
+    online = _record(cfg, "offline_to_online/td3bc_online/seed0")["curve"]["score_mean"]
+    cells = rows[3].split(" | ")
+    assert cells[2:4] == [f"{online[0]:.1f}", f"{min(online[1:]):.1f}"]  # at step 0, the lowest after it
     assert (md.parent / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -179,3 +182,10 @@ def test_the_sac_section_names_the_behaviour_runs_score_at_the_cells_last_step(t
     # the committed log of the package's SAC run is the one the report reads
     ref = dropin.behaviour_reference()
     assert ref is not None and ref["steps"][0] == 10000 and len(ref["steps"]) == len(ref["score_mean"])
+
+
+def test_the_lowest_score_after_the_start_skips_step_0():
+    curve = {"steps": [0, 5, 10, 15], "score_mean": [33.1, 0.5, 13.6, 20.0], "return_mean": [1.0, 2.0, 3.0, 4.0]}
+    assert dropin.lowest_after_start(curve) == 0.5
+    assert dropin.lowest_after_start({**curve, "score_mean": [0.1, 5.0, 7.0, 6.0]}) == 5.0  # not step 0's 0.1
+    assert dropin.lowest_after_start({"steps": [0], "score_mean": [3.0], "return_mean": [9.0]}) == 3.0

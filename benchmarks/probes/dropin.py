@@ -664,6 +664,12 @@ def area(curve: dict[str, Any]) -> float:
     return float(np.sum((values[1:] + values[:-1]) / 2 * np.diff(steps)) / (steps[-1] - steps[0]))
 
 
+def lowest_after_start(curve: dict[str, Any]) -> float:
+    """The lowest score of the curve after its first point (its first point where it has one only)."""
+    values = _values(curve)[1]
+    return float(values[1:].min() if len(values) > 1 else values[0])
+
+
 def _mean_std(values: Sequence[float]) -> str:
     values = np.asarray(values, dtype=np.float64)
     if len(values) == 1:
@@ -724,13 +730,15 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
         group = [r for rs in by["offline_to_online"].values() for r in rs]
         lines += ["## Offline to online: TD3BC then TD3, against TD3 from scratch", "", _settings_line(group) + ".", "",
                   "Score at online step 0: the TD3BC model's final offline score for `td3bc_online`, the untrained "
-                  "policy's for `td3_scratch`.", "",
-                  "| variant | seeds | score at online step 0 | score after the online steps | AUC online | "
-                  "wall time per cell (min) |", "|---|---|---|---|---|---|"]
+                  "policy's for `td3_scratch`. Lowest after step 0: the lowest evaluation after the first online "
+                  "steps (the dip where the policy unlearns what it had).", "",
+                  "| variant | seeds | score at online step 0 | lowest after step 0 | score after the online steps | "
+                  "AUC online | wall time per cell (min) |", "|---|---|---|---|---|---|---|"]
         for v, rs in by["offline_to_online"].items():
             if rs:
                 lines.append(f"| {VARIANT_LABELS[v]} | {len(rs)} ({', '.join(str(r['seed']) for r in rs)}) | "
                              f"{_mean_std([_values(r['curve'])[1][0] for r in rs])} | "
+                             f"{_mean_std([lowest_after_start(r['curve']) for r in rs])} | "
                              f"{_mean_std([_values(r['curve'])[1][-1] for r in rs])} | "
                              f"{_mean_std([area(r['curve']) for r in rs])} | "
                              f"{np.mean([r['wall_s'] for r in rs]) / 60:.1f} |")
