@@ -22,10 +22,10 @@ def _cells(out, seeds=(0,)):
     return plan(AUTHORS, AUTHORS.datasets, None, seeds, {d: d for d in AUTHORS.datasets}, out)
 
 
-def _finish(out, dataset, variant, seed):
+def _finish(out, dataset, variant, seed, **record):
     path = result_path(out, "authors", dataset, variant, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"final_normalized_score": 50.0}))
+    path.write_text(json.dumps({"final_normalized_score": 50.0, "variant": variant, **record}))
 
 
 def _pretrained(cell):
@@ -34,6 +34,12 @@ def _pretrained(cell):
     folder.mkdir(parents=True)
     (folder / "encoder.pt").write_bytes(b"x")
     (folder / "diagnostics.json").write_text(json.dumps({"curves": {}}))
+
+
+@pytest.fixture(autouse=True)
+def _datasets_on_disk(monkeypatch):
+    """Every dataset counts as made already (the allowance for making one has a test of its own)."""
+    monkeypatch.setattr(fit, "_dataset_missing", lambda cell: False)
 
 
 def test_the_first_cell_of_the_plan_that_fits_and_none_when_none_fits(tmp_path):
@@ -90,3 +96,42 @@ def test_the_command_line_prints_the_cell_or_nothing(tmp_path, capsys):
     assert len(capsys.readouterr().out.splitlines()) == len(_cells(tmp_path, (1,)))
     with pytest.raises(SystemExit):
         fit.main(["--protocol", "authors", "--out", str(tmp_path)])
+
+
+def test_finished_cells_of_the_protocol_give_their_variants_wall_minutes(tmp_path, monkeypatch):
+    cells = _cells(tmp_path)
+    td3bc = [c for c in cells if c.variant == "td3bc"]
+    paper = [c for c in cells if c.variant == "simsr_rs_ebs_paper"]
+    # two td3bc cells (50 and 70 min of TD3+BC: median 60) and one encoder cell (80 + 12 min of pretraining)
+    _finish(tmp_path, td3bc[0].dataset, "td3bc", 0, td3bc_wall_time_s=50 * 60.0)
+    _finish(tmp_path, td3bc[1].dataset, "td3bc", 0, td3bc_wall_time_s=70 * 60.0)
+    _finish(tmp_path, paper[0].dataset, "simsr_rs_ebs_paper", 0, td3bc_wall_time_s=80 * 60.0,
+            pretrain_wall_time_s=12 * 60.0)
+    # a resumed cell's stage times count one attempt only: not used
+    _finish(tmp_path, td3bc[2].dataset, "td3bc", 0, td3bc_wall_time_s=5 * 60.0, resumed_at=1000)
+    assert fit.measured_minutes(AUTHORS, tmp_path) == ({"td3bc": 60.0, "simsr_rs_ebs_paper": 80.0}, 12.0)
+    left = {c.name: c.minutes for c in fit.candidates(AUTHORS, [0], tmp_path, margin=1.0)}
+    assert left[f"{td3bc[3].dataset}/td3bc/seed0"] == pytest.approx(60.0)
+    assert left[f"{paper[1].dataset}/simsr_rs_ebs_paper/seed0"] == pytest.approx(92.0)  # with its pretraining
+    # a variant with no finished cell of its own takes the sweep's estimate
+    norm = next(c for c in cells if c.variant == "simsr_rs_ebs_norm" and c.dataset == paper[1].dataset)
+    assert left[f"{norm.dataset}/simsr_rs_ebs_norm/seed0"] == pytest.approx(estimate_cost([norm], tmp_path)[0] * 60)
+    # an encoder on disk takes the pretraining off; a dataset not on disk adds the time to make it
+    _pretrained(paper[1])
+    monkeypatch.setattr(fit, "_dataset_missing", lambda cell: cell.dataset == td3bc[3].dataset)
+    left = {c.name: c.minutes for c in fit.candidates(AUTHORS, [0], tmp_path, margin=1.0)}
+    assert left[f"{paper[1].dataset}/simsr_rs_ebs_paper/seed0"] == pytest.approx(80.0)
+    assert left[f"{td3bc[3].dataset}/td3bc/seed0"] == pytest.approx(60.0 + fit.GENERATE_MINUTES)
+
+
+def test_a_dataset_counts_as_missing_until_its_file_is_where_the_sweep_makes_it(tmp_path, monkeypatch):
+    from sb3_bisim.data.generate import default_output
+
+    monkeypatch.undo()  # the real check, not the autouse stand-in
+    monkeypatch.setenv("SB3_BISIM_DATA", str(tmp_path / "data"))
+    cell = _cells(tmp_path)[0]
+    assert fit._dataset_missing(cell)
+    path = default_output(cell.dataset, cell.dataset_size, 0)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"")
+    assert not fit._dataset_missing(cell)

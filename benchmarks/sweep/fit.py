@@ -6,9 +6,13 @@ cells of some seeds that are not finished and not running in another live proces
 in the minutes left: a cell whose shared encoder is already pretrained on this disk first (its siblings' pretraining
 is otherwise lost with the session), then the plan's order (seed first, as the sweep runs them).
 
-A cell's estimate is the sweep's own (``--dry-run``'s :func:`~benchmarks.sweep.cost.estimate_cost`, from the finished
-cells' seconds per step, or the protocol's measured seconds per step before it has any), without its pretraining
-when the encoder it shares is on disk, times ``margin`` (the workers run at nice 19, slower while other work runs).
+A cell's estimate is in wall minutes, times ``margin`` (the workers run at nice 19, slower while other work runs):
+its TD3+BC stage, the median ``td3bc_wall_time_s`` of the protocol's finished cells of its variant, plus its
+pretraining where the encoder it needs is not on this disk, the median ``pretrain_wall_time_s`` of the protocol's
+finished cells (the wall times, not the CPU seconds: a cell that found its shared encoder pretrained records only its
+own CPU); a variant without finished cells of this protocol takes the sweep's own estimate (``--dry-run``'s
+:func:`~benchmarks.sweep.cost.estimate_cost`: the protocol's measured seconds per step), and a stage without any,
+that too. A dataset not yet on this disk adds :data:`GENERATE_MINUTES` (the sweep makes it before the cell).
 
     python -m benchmarks.sweep.fit --protocol authors --seeds 0 --minutes 150 [--exclude DATASET/VARIANT/SEED ...]
         # prints "DATASET VARIANT SEED MINUTES" of the cell to run next, or nothing when none fits
@@ -30,11 +34,14 @@ from benchmarks.sweep.cells import Cell, claim_path, is_finished
 from benchmarks.sweep.cost import estimate_cost
 from benchmarks.sweep.plan import plan
 from benchmarks.sweep.protocols import PROTOCOLS, Protocol
+from sb3_bisim.data.generate import default_output
 from sb3_bisim.experiment.pretrain_run import finished_pretrain
 from sb3_bisim.files import pid_alive
 
 #: the default factor on a cell's estimate
 MARGIN = 1.15
+#: minutes to allow for making a dataset of 1M transitions that is not on this disk yet (about 3-4 here)
+GENERATE_MINUTES = 6.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,21 +76,68 @@ def _encoder_ready(cell: Cell) -> bool:
     return finished_pretrain(shared_pretraining_folder(cell, pretrain)) is not None
 
 
+def _median(values: list[float]) -> float | None:
+    values = sorted(values)
+    if not values:
+        return None
+    mid = len(values) // 2
+    return values[mid] if len(values) % 2 else (values[mid - 1] + values[mid]) / 2
+
+
+def measured_minutes(protocol: Protocol, out_root: str | pathlib.Path) -> tuple[dict[str, float], float | None]:
+    """``({variant: median TD3+BC wall minutes}, median pretraining wall minutes)`` of the protocol's finished
+    cells (those resumed mid-way, whose stage times count only an attempt, left out)."""
+    train: dict[str, list[float]] = {}
+    pretrain: list[float] = []
+    for path in (pathlib.Path(out_root) / protocol.name).glob("*/*/seed*.json"):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if not isinstance(record, dict) or "final_normalized_score" not in record or record.get("resumed_at"):
+            continue
+        if isinstance(record.get("td3bc_wall_time_s"), (int, float)):
+            train.setdefault(str(record.get("variant")), []).append(record["td3bc_wall_time_s"] / 60.0)
+        if isinstance(record.get("pretrain_wall_time_s"), (int, float)) and not record.get("pretrain_resumed_at"):
+            pretrain.append(record["pretrain_wall_time_s"] / 60.0)
+    return {v: _median(m) for v, m in train.items()}, _median(pretrain)
+
+
+def _dataset_missing(cell: Cell) -> bool:
+    try:
+        return not default_output(cell.dataset, cell.dataset_size, 0).exists()
+    except Exception:  # not a generated id (a file): nothing to make
+        return False
+
+
 def candidates(protocol: Protocol, seeds: Sequence[int], out_root: str | pathlib.Path,
                margin: float = MARGIN) -> list[Candidate]:
     """The cells of ``seeds`` not finished yet, in the plan's order, each with its estimate."""
     cells = plan(protocol, protocol.datasets, None, seeds, {d: d for d in protocol.datasets}, out_root)
-    hours: dict[tuple[str, bool], float] = {}  # the estimate depends on the variant and the pretraining only
+    train, pretrain = measured_minutes(protocol, out_root)
+    no_pretraining = dataclasses.replace(protocol, pretrain_steps=0)
+    prior: dict[tuple[str, bool], float] = {}  # the sweep's estimate, by variant and with or without pretraining
+
+    def estimate(cell: Cell, with_pretraining: bool) -> float:
+        if (cell.variant, with_pretraining) not in prior:
+            costed = cell if with_pretraining else dataclasses.replace(cell, protocol=no_pretraining)
+            prior[cell.variant, with_pretraining] = estimate_cost([costed], out_root)[0] * 60.0
+        return prior[cell.variant, with_pretraining]
+
     out = []
     for cell in cells:
         if is_finished(cell.path):
             continue
         ready = _encoder_ready(cell)
-        if (cell.variant, ready) not in hours:
-            # without its pretraining where the encoder it shares is on disk
-            costed = dataclasses.replace(cell, protocol=dataclasses.replace(protocol, pretrain_steps=0)) if ready else cell
-            hours[cell.variant, ready] = estimate_cost([costed], out_root)[0]
-        out.append(Candidate(cell, hours[cell.variant, ready] * 60.0 * margin, ready, _running(cell)))
+        pretrains = train_config(cell).pretrain is not None and not ready
+        minutes = train.get(cell.variant)
+        if minutes is None:
+            minutes = estimate(cell, pretrains)
+        elif pretrains:
+            minutes += pretrain if pretrain is not None else estimate(cell, True) - estimate(cell, False)
+        if _dataset_missing(cell):
+            minutes += GENERATE_MINUTES
+        out.append(Candidate(cell, minutes * margin, ready, _running(cell)))
     return out
 
 
