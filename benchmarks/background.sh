@@ -156,8 +156,9 @@ run_dropin_fitted() {  # worker K: the drop-in cells one at a time, each one who
   git -C "$DROPIN_WT" checkout --quiet --detach "$DROPIN_REF"
   while true; do
     left="$(minutes_left)"
-    # the dry run's lines "  EXPERIMENT/VARIANT/seedK   H core-h (M min)": the first not tried whose M fits
-    pick="$(cd "$DROPIN_WT" && PYTHONPATH="$DROPIN_WT" OMP_NUM_THREADS=1 nice -n 19 "$PY" -m benchmarks.probes.dropin \
+    # the dry run's lines "  EXPERIMENT/VARIANT/seedK   H core-h (M min)": the first not tried whose M fits (main's
+    # dry run: its estimate takes the online stage from the finished cells; the cell runs from the worktree)
+    pick="$(cd "$MAIN" && PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" -m benchmarks.probes.dropin \
       --out "$DROPIN_OUT" --work "$WORK/dropin-work" --dry-run 2>/dev/null |
       awk -v left="$left" -v tried="$tried" '$3 == "core-h" && $1 ~ /\/seed[0-9]+$/ {
         m = substr($4, 2) + 0; if (m <= left && index(tried, " " $1 " ") == 0) { print $1, m; exit } }')"

@@ -189,3 +189,16 @@ def test_the_lowest_score_after_the_start_skips_step_0():
     assert dropin.lowest_after_start(curve) == 0.5
     assert dropin.lowest_after_start({**curve, "score_mean": [0.1, 5.0, 7.0, 6.0]}) == 5.0  # not step 0's 0.1
     assert dropin.lowest_after_start({"steps": [0], "score_mean": [3.0], "return_mean": [9.0]}) == 3.0
+
+
+def test_the_estimate_takes_the_online_stage_from_the_finished_cells_of_the_same_settings(run):
+    import dataclasses
+
+    _, cfg, _, _ = run
+    measured = dropin.measured_online_seconds(cfg)
+    assert set(measured) == {tuple(c.split("/")[:2]) for c in CELLS}
+    assert measured["sac", "scratch"] == _record(cfg, "sac/scratch/seed0")["learn_wall_s"]
+    ((_, seconds),) = dropin.estimate([dropin.Cell("sac", "scratch", 1)], cfg)
+    assert seconds == measured["sac", "scratch"]
+    # cells finished with other settings do not count
+    assert dropin.measured_online_seconds(dataclasses.replace(cfg, steps=cfg.steps * 2)) == {}

@@ -583,11 +583,29 @@ def _generation_cost(dataset: str) -> float:
     return GENERATED_SIZES.get(dataset, 1_000_000) / rate
 
 
+def measured_online_seconds(cfg: Config) -> dict[tuple[str, str], float]:
+    """The median online stage (``learn_wall_s``: ``learn`` with its evaluations) of the finished cells of each
+    (experiment, variant), counting only cells finished with the settings ``cfg`` gives them."""
+    found: dict[tuple[str, str], list[float]] = {}
+    for record in read_cells(cfg.out):
+        try:
+            cell = Cell(record["experiment"], record["variant"], int(record["seed"]))
+            seconds = float(record["learn_wall_s"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        if cell.variant in EXPERIMENTS.get(cell.experiment, ()) and cell_status(cell, cfg) == "done":
+            found.setdefault((cell.experiment, cell.variant), []).append(seconds)
+    return {key: float(np.median(values)) for key, values in found.items()}
+
+
 def estimate(cells: Sequence[Cell], cfg: Config, notes: list[str] | None = None) -> list[tuple[Cell, float]]:
-    """Each cell's cost in seconds of one core; a shared encoder, offline model or dataset is counted once, in the
-    first cell that needs it (none when it is cached already), and named in ``notes``."""
+    """Each cell's cost in seconds of one core: its online stage from the finished cells of its variant where there
+    are any (:func:`measured_online_seconds`), else from :data:`THROUGHPUT`; a shared encoder, offline model or
+    dataset is counted once, in the first cell that needs it (none when it is cached already), and named in
+    ``notes``."""
     counted: set[str] = set()
     notes = [] if notes is None else notes
+    measured = measured_online_seconds(cfg)
     out = []
 
     def once(key: str, seconds: float, cell: Cell, what: str) -> float:
@@ -598,21 +616,22 @@ def estimate(cells: Sequence[Cell], cfg: Config, notes: list[str] | None = None)
         return seconds
 
     for cell in cells:
+        online = measured.get((cell.experiment, cell.variant))
         if cell.experiment == "sac":
-            cost = _online_cost(cfg, THROUGHPUT[f"sac_{cell.variant}"], cfg.learning_starts)
+            cost = online or _online_cost(cfg, THROUGHPUT[f"sac_{cell.variant}"], cfg.learning_starts)
             if cell.variant != "scratch" and _ready(encoder_path(cfg, cell.seed)) is None:
                 cost += once(f"encoder{cell.seed}", cfg.pretrain_steps / THROUGHPUT["pretrain"], cell,
                              f"pretraining the seed's encoder ({cfg.pretrain_steps} steps)")
                 cost += once(cfg.pretrain_dataset, _generation_cost(cfg.pretrain_dataset), cell,
                              f"making {cfg.pretrain_dataset} (not cached)")
         elif cell.variant == "td3bc_online":
-            cost = _online_cost(cfg, THROUGHPUT["td3"], 0)
+            cost = online or _online_cost(cfg, THROUGHPUT["td3"], 0)
             if _ready(offline_path(cfg, cell.seed)) is None:
                 cost += cfg.offline_steps / THROUGHPUT["td3bc"] + _evals_cost(cfg, cfg.offline_steps)
                 cost += once(cfg.offline_dataset, _generation_cost(cfg.offline_dataset), cell,
                              f"making {cfg.offline_dataset} (not cached)")
         else:
-            cost = _online_cost(cfg, THROUGHPUT["td3"], cfg.learning_starts)
+            cost = online or _online_cost(cfg, THROUGHPUT["td3"], cfg.learning_starts)
         out.append((cell, cost))
     return out
 
@@ -635,8 +654,12 @@ def dry_run(cells: Sequence[Cell], cfg: Config, force: bool = False) -> float:
     for note in notes:
         print(f"  ({note})")
     total = sum(s for _, s in costs) / 3600
-    print(f"total: {total:.2f} core-hours ({total * 60:.1f} core-min), one core per process; from the THROUGHPUT "
-          f"constants of {pathlib.Path(__file__).name}, evaluations counted at 1000-step episodes (an upper bound)")
+    measured = sorted(f"{e}/{v}" for e, v in measured_online_seconds(cfg))
+    print(f"total: {total:.2f} core-hours ({total * 60:.1f} core-min), one core per process; the online stage from "
+          f"the finished cells of {', '.join(measured)} (their median) and " if measured else
+          f"total: {total:.2f} core-hours ({total * 60:.1f} core-min), one core per process; ", end="")
+    print(f"from the THROUGHPUT constants of {pathlib.Path(__file__).name}"
+          + (" for the rest" if measured else "") + ", evaluations counted at 1000-step episodes (an upper bound)")
     return total
 
 
