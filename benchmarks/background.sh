@@ -261,6 +261,15 @@ write_status() {  # FILE: the cells in, the core-hours left and the last 12 hour
     echo
     estimate | sed 's/^/- /'
     echo
+    for protocol in $ACTIVE; do
+      echo "The $protocol cells left per variant, with their estimates in wall minutes (\`python -m benchmarks.sweep.fit"\
+        "--protocol $protocol --summary\`; \`--list\` for each cell: a worker with a deadline starts a cell only when"\
+        "it fits in the minutes left):"
+      echo
+      (cd "$MAIN" && PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" -m benchmarks.sweep.fit --protocol "$protocol" \
+        --out "$OUT" --summary) | sed 's/^/- /'
+      echo
+    done
     echo "Cells finished in the last 12 hours (\`python -m benchmarks.report --protocol P --since UTC\`):"
     echo
     for protocol in $ACTIVE; do

@@ -94,6 +94,11 @@ def test_the_command_line_prints_the_cell_or_nothing(tmp_path, capsys):
     assert capsys.readouterr().out == ""
     assert fit.main(["--protocol", "authors", "--seeds", "1", "--out", str(tmp_path), "--list"]) == 0
     assert len(capsys.readouterr().out.splitlines()) == len(_cells(tmp_path, (1,)))
+    assert fit.main(["--protocol", "authors", "--out", str(tmp_path), "--summary"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    per_variant = {v: sum(c.variant == v for c in _cells(tmp_path, AUTHORS.seeds)) for v in AUTHORS.variants_of(first.dataset)}
+    assert [line.split(":")[0] for line in lines] == list(per_variant)
+    assert all(f": {per_variant[line.split(':')[0]]} cells left" in line for line in lines)
     with pytest.raises(SystemExit):
         fit.main(["--protocol", "authors", "--out", str(tmp_path)])
 

@@ -17,6 +17,7 @@ that too. A dataset not yet on this disk adds :data:`GENERATE_MINUTES` (the swee
     python -m benchmarks.sweep.fit --protocol authors --seeds 0 --minutes 150 [--exclude DATASET/VARIANT/SEED ...]
         # prints "DATASET VARIANT SEED MINUTES" of the cell to run next, or nothing when none fits
     python -m benchmarks.sweep.fit --protocol authors --list   # every cell left, its estimate and its state
+    python -m benchmarks.sweep.fit --protocol authors --summary   # the cells left per variant and their estimates
 """
 
 from __future__ import annotations
@@ -165,9 +166,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--exclude", nargs="*", default=[], help="cells not to pick (DATASET/VARIANT/seedK)")
     parser.add_argument("--margin", type=float, default=MARGIN, help=f"factor on each estimate ({MARGIN})")
     parser.add_argument("--list", action="store_true", help="list every cell left with its estimate")
+    parser.add_argument("--summary", action="store_true", help="the cells left per variant, with their estimates")
     args = parser.parse_args(argv)
     protocol = PROTOCOLS[args.protocol]
     seeds = args.seeds if args.seeds is not None else list(protocol.seeds)
+    if args.summary:
+        by: dict[str, list[float]] = {}
+        for c in candidates(protocol, seeds, args.out, args.margin):
+            by.setdefault(c.cell.variant, []).append(c.minutes)
+        for variant, minutes in by.items():
+            print(f"{variant}: {len(minutes)} cells left, {min(minutes):.0f} to {max(minutes):.0f} min each")
+        if not by:
+            print("no cells left")
+        return 0
     if args.list:
         for c in candidates(protocol, seeds, args.out, args.margin):
             state = "running" if c.running else "encoder on disk" if c.encoder_ready else ""
