@@ -16,8 +16,8 @@ from benchmarks.probes import dropin
 from sb3_bisim import TD3BC, BisimEncoder, save_dataset
 
 STEPS, EVAL_EVERY = 60, 20
-CELLS = ["sac/scratch/seed0", "sac/frozen/seed0", "sac/finetuned/seed0", "offline_to_online/td3bc_online/seed0",
-         "offline_to_online/td3_scratch/seed0"]
+CELLS = ["sac/scratch/seed0", "sac/frozen/seed0", "sac/finetuned/seed0", "sac/finetuned_untrained/seed0",
+         "offline_to_online/td3bc_online/seed0", "offline_to_online/td3_scratch/seed0"]
 
 
 def _args(folder: pathlib.Path, dataset: pathlib.Path, *more: str) -> list[str]:
@@ -63,8 +63,9 @@ def test_each_cell_writes_its_record_with_the_curve(run):
         assert curve["score_mean"][-1] == pytest.approx(100 * (curve["return_mean"][-1] + 20.272305) / (3234.3 + 20.272305))
         assert record["settings"]["steps"] == STEPS and record["settings"]["eval_episodes"] == 1
         assert {"torch", "stable_baselines3", "mujoco", "sb3_bisim"} <= set(record["versions"]) and record["cpu"]
-    # the work folder holds the shared encoder and the offline model, the cells folder only the records
-    assert len(list((cfg.work / "encoders").rglob("*.pt"))) == 1 and len(list((cfg.work / "offline").rglob("*.zip"))) == 1
+    # the work folder holds the shared encoder, the control's untrained one and the offline model, the cells folder
+    # only the records
+    assert len(list((cfg.work / "encoders").rglob("*.pt"))) == 2 and len(list((cfg.work / "offline").rglob("*.zip"))) == 1
     assert sorted(p.relative_to(cfg.out).as_posix() for p in cfg.out.rglob("*") if p.is_file()) == sorted(
         f"{n}.json" for n in CELLS)
 
@@ -73,7 +74,7 @@ def test_a_rerun_skips_the_finished_cells(run, dataset_file, capsys):
     folder, cfg, _, _ = run
     mtimes = {n: (cfg.out / f"{n}.json").stat().st_mtime_ns for n in CELLS}
     assert dropin.main(_args(folder, dataset_file)) == 0
-    assert "5 done" in capsys.readouterr().out
+    assert f"{len(CELLS)} done" in capsys.readouterr().out
     assert {n: (cfg.out / f"{n}.json").stat().st_mtime_ns for n in CELLS} == mtimes
     # other settings: the finished cells are kept, not redone, and the dry run says so
     other = dropin.config_from_args(dropin.parser().parse_args(_args(folder, dataset_file, "--eval-episodes", "2")))
@@ -98,6 +99,26 @@ def test_the_frozen_encoder_keeps_the_files_weights_and_the_fine_tuned_one_learn
                for e in tuned)  # the dataset's statistics stay
     assert set(_record(cfg, "sac/frozen/seed0")["encoder_change"].values()) == {0.0}
     assert min(_record(cfg, "sac/finetuned/seed0")["encoder_change"].values()) > 0
+
+
+def test_the_control_fine_tunes_the_same_encoder_at_its_initial_weights(run, dataset_file):
+    _, cfg, _, _ = run
+    untrained = pathlib.Path(_record(cfg, "sac/finetuned_untrained/seed0")["encoder"]["path"])
+    trained = pathlib.Path(_record(cfg, "sac/finetuned/seed0")["encoder"]["path"])
+    assert untrained != trained
+    u, t = BisimEncoder.load(untrained).state_dict(), BisimEncoder.load(trained).state_dict()
+    assert u.keys() == t.keys()
+    # the dataset's normalisation statistics are the trained encoder's; the weights are not
+    assert all(th.equal(u[k], t[k]) for k in u if "normalizer" in k)
+    assert any(not th.equal(u[k], t[k]) for k in u if "normalizer" not in k)
+    # pretraining at learning rate 0: the weights are the seed's initial ones, whatever the steps
+    longer = dropin.config_from_args(dropin.parser().parse_args(
+        _args(untrained.parents[3], dataset_file, "--pretrain-steps", "30", "--work", str(cfg.work.parent / "work30"))))
+    again = BisimEncoder.load(dropin.get_encoder(longer, 0, untrained=True)[0]).state_dict()
+    assert all(th.equal(again[k], u[k]) for k in u)
+    # and it is fine-tuned: the control's extractors moved away from the file
+    assert min(_record(cfg, "sac/finetuned_untrained/seed0")["encoder_change"].values()) > 0
+    assert _record(cfg, "sac/finetuned_untrained/seed0")["settings"]["encoder"]["pretrain"]["learning_rate"] == 0.0
 
 
 def test_offline_to_online_starts_from_the_td3bc_models_policy(run):
@@ -129,12 +150,12 @@ def test_the_report_has_one_row_per_variant_and_the_curves(run):
     text = md.read_text()
     rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| variant")]
     assert [r.split(" | ")[0].lstrip("| ") for r in rows] == [dropin.VARIANT_LABELS[v] for v in (
-        "scratch", "frozen", "finetuned", "td3bc_online", "td3_scratch")]
+        "scratch", "frozen", "finetuned", "finetuned_untrained", "td3bc_online", "td3_scratch")]
     assert all(" | 1 (0) | " in r for r in rows)  # one seed, shown
     record = _record(cfg, "sac/frozen/seed0")
     assert f"| {record['curve']['score_mean'][-1]:.1f} |" in rows[1]
     online = _record(cfg, "offline_to_online/td3bc_online/seed0")["curve"]["score_mean"]
-    cells = rows[3].split(" | ")
+    cells = rows[4].split(" | ")
     assert cells[2:4] == [f"{online[0]:.1f}", f"{min(online[1:]):.1f}"]  # at step 0, the lowest after it
     assert (md.parent / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -142,15 +163,15 @@ def test_the_report_has_one_row_per_variant_and_the_curves(run):
 def test_the_dry_run_lists_the_cells_and_their_cost_and_writes_nothing(tmp_path, dataset_file, capsys):
     assert dropin.main(_args(tmp_path, dataset_file, "--dry-run", "--seeds", "0,1")) == 0
     out = capsys.readouterr().out
-    assert "10 of 10 cells left" in out
+    assert "12 of 12 cells left" in out
     assert all(f"{c.removesuffix('/seed0')}/seed{s}" in out for c in CELLS for s in (0, 1))
     total = float(re.search(r"total: ([0-9.]+) core-hours \(([0-9.]+) core-min\)", out).group(2))
     assert total > 0
     assert list(tmp_path.iterdir()) == []
-    # the full protocol: 15 cells, several core-hours
+    # the full protocol: 18 cells, several core-hours
     assert dropin.main(["--dry-run", "--out", str(tmp_path / "cells"), "--work", str(tmp_path / "work")]) == 0
     out = capsys.readouterr().out
-    assert "15 of 15 cells left" in out and float(re.search(r"total: ([0-9.]+) core-hours", out).group(1)) > 5
+    assert "18 of 18 cells left" in out and float(re.search(r"total: ([0-9.]+) core-hours", out).group(1)) > 5
     assert list(tmp_path.iterdir()) == []
 
 

@@ -2,14 +2,18 @@
 
 What it measures
 ----------------
-- ``sac``: SAC learning online in Hopper-v5 for ``--steps`` env steps (default 100k), three ways with the same seeds:
+- ``sac``: SAC learning online in Hopper-v5 for ``--steps`` env steps (default 100k), three ways and a control, with
+  the same seeds:
   ``scratch`` (raw states), ``frozen`` (a SimSR+RS+EBS ``BisimEncoder`` pretrained on ``hopper-medium-replay-v5``,
   its weights fixed) and ``finetuned`` (the same file with ``frozen=False``: actor and critic each fine-tune their
   own copy). The encoder of a seed is pretrained once (``--pretrain-steps``, default 10k) and shared by both encoder
   variants, through ``policy_kwargs=dict(features_extractor_class=BisimEncoder,
-  features_extractor_kwargs=dict(pretrained=path, frozen=...))``. SAC's defaults otherwise, except
-  ``learning_starts=10_000`` (uniform random actions first, as usual on MuJoCo) and a buffer of ``--steps``
-  transitions (it never fills, so the same as SB3's 1M).
+  features_extractor_kwargs=dict(pretrained=path, frozen=...))``. The control ``finetuned_untrained`` fine-tunes the
+  same encoder at its initial weights (its pretraining runs at learning rate 0, so the seed's initial weights and the
+  dataset's normalisation statistics are kept and nothing is learnt): what ``finetuned`` gains over it is the
+  pretraining's, what it gains over ``scratch`` is the architecture's and the input normalisation's. SAC's defaults
+  otherwise, except ``learning_starts=10_000`` (uniform random actions first, as usual on MuJoCo) and a buffer of
+  ``--steps`` transitions (it never fills, so the same as SB3's 1M).
 - ``offline_to_online``: ``td3bc_online`` is ``TD3BC`` (raw states, its defaults) trained offline on
   ``hopper-medium-v5`` for ``--offline-steps`` gradient steps (default 100k), then continued online as SB3's ``TD3``
   by ``sb3_bisim.td3bc.continue_online`` for ``--steps`` env steps, its replay buffer seeded with the offline
@@ -26,7 +30,7 @@ TD3BC model's final offline score. An evaluation at step t sees the model after 
 (TD3BC: after t gradient steps). The return and D4RL's normalised score (hopper's reference returns from
 ``sb3_bisim.data``) are recorded, mean and std over the episodes.
 
-A cell is (experiment, variant, seed): 5 variants x 3 seeds (0, 1, 2) = 15 cells. Each writes one JSON (settings, the
+A cell is (experiment, variant, seed): 6 variants x 3 seeds (0, 1, 2) = 18 cells. Each writes one JSON (settings, the
 evaluation curve, wall times, versions, the CPU) atomically into ``--out`` (default
 ``benchmarks/results/dropin/cells/<experiment>/<variant>/seed<k>.json``) when it ends. A finished cell is skipped on
 a rerun (one finished with other settings is kept and reported, unless ``--force``); an interrupted cell restarts.
@@ -39,7 +43,7 @@ Run
 ::
 
     OMP_NUM_THREADS=1 python -m benchmarks.probes.dropin --dry-run   # the cells left and their cost in core-hours
-    OMP_NUM_THREADS=1 python -m benchmarks.probes.dropin             # the 15 cells, one after another: ~14.5 core-hours
+    OMP_NUM_THREADS=1 python -m benchmarks.probes.dropin             # the 18 cells, one after another: ~19 core-hours
     python -m benchmarks.probes.dropin --report                      # benchmarks/results/dropin/report.md and curves.png
 
 The cost is ``--dry-run``'s estimate from the throughput constants below (:data:`THROUGHPUT`, measured with
@@ -106,13 +110,14 @@ BEHAVIOUR_RUN = RESULTS / "behaviour" / "hopper.json"
 SIMSR_RS_EBS: dict[str, Any] = {"objective": "simsr", "expectile": 0.6, "reward_scaling": "minmax", "reward_scale": None}
 #: the experiments and their variants, in report order
 EXPERIMENTS: dict[str, tuple[str, ...]] = {
-    "sac": ("scratch", "frozen", "finetuned"),
+    "sac": ("scratch", "frozen", "finetuned", "finetuned_untrained"),
     "offline_to_online": ("td3bc_online", "td3_scratch"),
 }
 VARIANT_LABELS = {
     "scratch": "SAC from scratch (raw states)",
     "frozen": "SAC on a frozen SimSR+RS+EBS encoder",
     "finetuned": "SAC on a fine-tuned SimSR+RS+EBS encoder",
+    "finetuned_untrained": "SAC on the same encoder fine-tuned from its initial weights (control: no pretraining)",
     "td3bc_online": "TD3BC offline, then TD3 online (continue_online)",
     "td3_scratch": "TD3 from scratch (raw states)",
 }
@@ -228,8 +233,11 @@ def eval_seed(seed: int) -> int:
     return EVAL_SEED_OFFSET + seed
 
 
-def encoder_settings(cfg: Config, seed: int) -> dict[str, Any]:
-    return {"dataset": _dataset_key(cfg.pretrain_dataset), "pretrain": dict(SIMSR_RS_EBS), "steps": cfg.pretrain_steps,
+def encoder_settings(cfg: Config, seed: int, untrained: bool = False) -> dict[str, Any]:
+    """The encoder of ``seed``: pretrained, or (``untrained``) at its initial weights, by pretraining at learning
+    rate 0."""
+    pretrain = {**SIMSR_RS_EBS, "learning_rate": 0.0} if untrained else dict(SIMSR_RS_EBS)
+    return {"dataset": _dataset_key(cfg.pretrain_dataset), "pretrain": pretrain, "steps": cfg.pretrain_steps,
             "seed": seed}
 
 
@@ -246,7 +254,8 @@ def cell_settings(cell: Cell, cfg: Config) -> dict[str, Any]:
     if cell.experiment == "sac":
         encoder = None
         if cell.variant != "scratch":
-            encoder = {**encoder_settings(cfg, cell.seed), "frozen": cell.variant == "frozen"}
+            encoder = {**encoder_settings(cfg, cell.seed, untrained=cell.variant == "finetuned_untrained"),
+                       "frozen": cell.variant == "frozen"}
         return {**common, "algo": "SAC", "sac_kwargs": {"learning_starts": cfg.learning_starts,
                                                         "buffer_size": min(cfg.steps, 1_000_000)},
                 "encoder": encoder}
@@ -360,27 +369,32 @@ def _ready(path: pathlib.Path) -> dict[str, Any] | None:
         return None
 
 
-def encoder_path(cfg: Config, seed: int) -> pathlib.Path:
-    settings = encoder_settings(cfg, seed)
+def encoder_path(cfg: Config, seed: int, untrained: bool = False) -> pathlib.Path:
+    settings = encoder_settings(cfg, seed, untrained)
+    name = "untrained" if untrained else "simsr_rs_ebs"
     return (cfg.work / "encoders" / _slug(cfg.pretrain_dataset)
-            / f"simsr_rs_ebs-{cfg.pretrain_steps}steps-seed{seed}-{_digest(settings)}.pt")
+            / f"{name}-{cfg.pretrain_steps}steps-seed{seed}-{_digest(settings)}.pt")
 
 
-def get_encoder(cfg: Config, seed: int) -> tuple[pathlib.Path, dict[str, Any]]:
-    """The pretrained SimSR+RS+EBS encoder of ``seed`` (made once, under a lock, then reused by both variants)."""
-    path = encoder_path(cfg, seed)
+def get_encoder(cfg: Config, seed: int, untrained: bool = False) -> tuple[pathlib.Path, dict[str, Any]]:
+    """The pretrained SimSR+RS+EBS encoder of ``seed`` (made once, under a lock, then reused by both variants), or
+    (``untrained``) the same encoder at its initial weights."""
+    path = encoder_path(cfg, seed, untrained)
+    settings = encoder_settings(cfg, seed, untrained)
     with file_lock(path):
         info = _ready(path)
         if info is None:
             if cfg.verbose:
                 print(f"[encoder seed{seed}] pretraining SimSR+RS+EBS on {cfg.pretrain_dataset} for "
-                      f"{cfg.pretrain_steps} steps -> {path}", flush=True)
+                      f"{cfg.pretrain_steps} steps{' at learning rate 0 (untrained)' if untrained else ''} -> {path}",
+                      flush=True)
             dataset = load_dataset(cfg.pretrain_dataset, env=cfg.env_id)
             start = time.perf_counter()
-            encoder = pretrain_encoder(dataset, **SIMSR_RS_EBS, steps=cfg.pretrain_steps, seed=seed, device=cfg.device)
+            encoder = pretrain_encoder(dataset, **settings["pretrain"], steps=cfg.pretrain_steps, seed=seed,
+                                       device=cfg.device)
             wall = time.perf_counter() - start
             encoder.save(path, overwrite=True)
-            info = {"settings": encoder_settings(cfg, seed), "wall_s": wall, "transitions": len(dataset),
+            info = {"settings": settings, "wall_s": wall, "transitions": len(dataset),
                     "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "cpu": cpu_model()}
             write_json_atomically(path.with_suffix(".json"), info)
             info = {**info, "from_cache": False}
@@ -432,7 +446,7 @@ def run_sac(cell: Cell, cfg: Config) -> tuple[dict[str, Any], SAC]:
     policy_kwargs = None
     encoder = None
     if cell.variant != "scratch":
-        encoder, info = get_encoder(cfg, cell.seed)
+        encoder, info = get_encoder(cfg, cell.seed, untrained=cell.variant == "finetuned_untrained")
         record["encoder"] = {"path": str(encoder), **info}
         policy_kwargs = dict(features_extractor_class=BisimEncoder,
                              features_extractor_kwargs=dict(pretrained=str(encoder), frozen=cell.variant == "frozen"))
@@ -616,11 +630,17 @@ def estimate(cells: Sequence[Cell], cfg: Config, notes: list[str] | None = None)
         return seconds
 
     for cell in cells:
-        online = measured.get((cell.experiment, cell.variant))
+        # the control runs the fine-tuned variant's networks: its measured time stands in until the control has its own
+        online = measured.get((cell.experiment, cell.variant)) or measured.get(
+            (cell.experiment, cell.variant.removesuffix("_untrained")))
         if cell.experiment == "sac":
-            cost = online or _online_cost(cfg, THROUGHPUT[f"sac_{cell.variant}"], cfg.learning_starts)
-            if cell.variant != "scratch" and _ready(encoder_path(cfg, cell.seed)) is None:
-                cost += once(f"encoder{cell.seed}", cfg.pretrain_steps / THROUGHPUT["pretrain"], cell,
+            # the control costs what the fine-tuned encoder costs (the same networks)
+            rate = THROUGHPUT[f"sac_{cell.variant.removesuffix('_untrained')}"]
+            cost = online or _online_cost(cfg, rate, cfg.learning_starts)
+            untrained = cell.variant == "finetuned_untrained"
+            if cell.variant != "scratch" and _ready(encoder_path(cfg, cell.seed, untrained)) is None:
+                cost += once(f"encoder{cell.seed}{'-untrained' if untrained else ''}",
+                             cfg.pretrain_steps / THROUGHPUT["pretrain"], cell,
                              f"pretraining the seed's encoder ({cfg.pretrain_steps} steps)")
                 cost += once(cfg.pretrain_dataset, _generation_cost(cfg.pretrain_dataset), cell,
                              f"making {cfg.pretrain_dataset} (not cached)")
