@@ -66,6 +66,9 @@ def test_finished_running_and_excluded_cells_are_skipped(tmp_path):
     dead.wait()
     claim.write_text(json.dumps({"host": os.uname().nodename, "pid": dead.pid, "started": "then"}))
     assert fit.next_cell(AUTHORS, [0], tmp_path, 10_000).cell == cells[1]
+    # the same pid on another host is that host's process: its claim holds, as the sweep's own claims do
+    claim.write_text(json.dumps({"host": "elsewhere", "pid": dead.pid, "started": "then"}))
+    assert fit.next_cell(AUTHORS, [0], tmp_path, 10_000).cell == cells[2]
     names = [c.name for c in fit.candidates(AUTHORS, [0], tmp_path)]
     assert f"{cells[0].dataset}/{cells[0].variant}/seed0" not in names and len(names) == len(cells) - 1
 

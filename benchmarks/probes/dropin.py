@@ -200,6 +200,11 @@ class Cell:
     def path(self, out: pathlib.Path) -> pathlib.Path:
         return out / self.experiment / self.variant / f"seed{self.seed}.json"
 
+    @property
+    def untrained(self) -> bool:
+        """Whether it is the control: SAC on the encoder at its initial weights."""
+        return self.variant == "finetuned_untrained"
+
 
 def plan(experiments: Sequence[str] | None = None, variants: Sequence[str] | None = None,
          seeds: Sequence[int] = (0, 1, 2)) -> list[Cell]:
@@ -254,8 +259,7 @@ def cell_settings(cell: Cell, cfg: Config) -> dict[str, Any]:
     if cell.experiment == "sac":
         encoder = None
         if cell.variant != "scratch":
-            encoder = {**encoder_settings(cfg, cell.seed, untrained=cell.variant == "finetuned_untrained"),
-                       "frozen": cell.variant == "frozen"}
+            encoder = {**encoder_settings(cfg, cell.seed, cell.untrained), "frozen": cell.variant == "frozen"}
         return {**common, "algo": "SAC", "sac_kwargs": {"learning_starts": cfg.learning_starts,
                                                         "buffer_size": min(cfg.steps, 1_000_000)},
                 "encoder": encoder}
@@ -446,7 +450,7 @@ def run_sac(cell: Cell, cfg: Config) -> tuple[dict[str, Any], SAC]:
     policy_kwargs = None
     encoder = None
     if cell.variant != "scratch":
-        encoder, info = get_encoder(cfg, cell.seed, untrained=cell.variant == "finetuned_untrained")
+        encoder, info = get_encoder(cfg, cell.seed, cell.untrained)
         record["encoder"] = {"path": str(encoder), **info}
         policy_kwargs = dict(features_extractor_class=BisimEncoder,
                              features_extractor_kwargs=dict(pretrained=str(encoder), frozen=cell.variant == "frozen"))
@@ -612,14 +616,15 @@ def measured_online_seconds(cfg: Config) -> dict[tuple[str, str], float]:
     return {key: float(np.median(values)) for key, values in found.items()}
 
 
-def estimate(cells: Sequence[Cell], cfg: Config, notes: list[str] | None = None) -> list[tuple[Cell, float]]:
+def estimate(cells: Sequence[Cell], cfg: Config, notes: list[str] | None = None,
+             measured: dict[tuple[str, str], float] | None = None) -> list[tuple[Cell, float]]:
     """Each cell's cost in seconds of one core: its online stage from the finished cells of its variant where there
     are any (:func:`measured_online_seconds`), else from :data:`THROUGHPUT`; a shared encoder, offline model or
     dataset is counted once, in the first cell that needs it (none when it is cached already), and named in
-    ``notes``."""
+    ``notes``. ``measured``: :func:`measured_online_seconds`, where the caller has it already."""
     counted: set[str] = set()
     notes = [] if notes is None else notes
-    measured = measured_online_seconds(cfg)
+    measured = measured_online_seconds(cfg) if measured is None else measured
     out = []
 
     def once(key: str, seconds: float, cell: Cell, what: str) -> float:
@@ -637,9 +642,8 @@ def estimate(cells: Sequence[Cell], cfg: Config, notes: list[str] | None = None)
             # the control costs what the fine-tuned encoder costs (the same networks)
             rate = THROUGHPUT[f"sac_{cell.variant.removesuffix('_untrained')}"]
             cost = online or _online_cost(cfg, rate, cfg.learning_starts)
-            untrained = cell.variant == "finetuned_untrained"
-            if cell.variant != "scratch" and _ready(encoder_path(cfg, cell.seed, untrained)) is None:
-                cost += once(f"encoder{cell.seed}{'-untrained' if untrained else ''}",
+            if cell.variant != "scratch" and _ready(encoder_path(cfg, cell.seed, cell.untrained)) is None:
+                cost += once(f"encoder{cell.seed}{'-untrained' if cell.untrained else ''}",
                              cfg.pretrain_steps / THROUGHPUT["pretrain"], cell,
                              f"pretraining the seed's encoder ({cfg.pretrain_steps} steps)")
                 cost += once(cfg.pretrain_dataset, _generation_cost(cfg.pretrain_dataset), cell,
@@ -665,7 +669,8 @@ def dry_run(cells: Sequence[Cell], cfg: Config, force: bool = False) -> float:
           f"{cfg.pretrain_steps} steps on {cfg.pretrain_dataset}, offline {cfg.offline_steps} steps on "
           f"{cfg.offline_dataset}, learning_starts {cfg.learning_starts}, seed_buffer {cfg.seed_buffer}")
     notes: list[str] = []
-    costs = estimate(left, cfg, notes)
+    measured = measured_online_seconds(cfg)
+    costs = estimate(left, cfg, notes, measured)
     for cell, seconds in costs:
         print(f"  {cell.name:<40} {seconds / 3600:6.2f} core-h ({seconds / 60:.1f} min)")
     for cell in cells:
@@ -674,12 +679,11 @@ def dry_run(cells: Sequence[Cell], cfg: Config, force: bool = False) -> float:
     for note in notes:
         print(f"  ({note})")
     total = sum(s for _, s in costs) / 3600
-    measured = sorted(f"{e}/{v}" for e, v in measured_online_seconds(cfg))
-    print(f"total: {total:.2f} core-hours ({total * 60:.1f} core-min), one core per process; the online stage from "
-          f"the finished cells of {', '.join(measured)} (their median) and " if measured else
-          f"total: {total:.2f} core-hours ({total * 60:.1f} core-min), one core per process; ", end="")
-    print(f"from the THROUGHPUT constants of {pathlib.Path(__file__).name}"
-          + (" for the rest" if measured else "") + ", evaluations counted at 1000-step episodes (an upper bound)")
+    constants = f"the THROUGHPUT constants of {pathlib.Path(__file__).name}"
+    basis = (f"the online stage from the finished cells of {', '.join(sorted(f'{e}/{v}' for e, v in measured))} "
+             f"(their median) and {constants} for the rest" if measured else constants)
+    print(f"total: {total:.2f} core-hours ({total * 60:.1f} core-min), one core per process; from {basis}, "
+          "evaluations counted at 1000-step episodes (an upper bound)")
     return total
 
 
@@ -807,13 +811,17 @@ def behaviour_reference(path: pathlib.Path = BEHAVIOUR_RUN) -> dict[str, list[fl
         return None
 
 
+def _reference_upto(ref: dict[str, list[float]], last: float) -> list[int]:
+    """The indices of the reference run's evaluations at or before step ``last``."""
+    return [i for i, s in enumerate(ref["steps"]) if s <= last]
+
+
 def _reference_lines(records: list[dict[str, Any]], path: pathlib.Path = BEHAVIOUR_RUN) -> list[str]:
     """A paragraph: the behaviour run's score at the SAC cells' last step (the last logged step not beyond it)."""
     ref = behaviour_reference(path)
     if ref is None or not records:
         return []
-    last = max(float(r["settings"]["steps"]) for r in records)
-    at = [i for i, s in enumerate(ref["steps"]) if s <= last]
+    at = _reference_upto(ref, max(float(r["settings"]["steps"]) for r in records))
     if not at:
         return []
     i = at[-1]
@@ -850,11 +858,9 @@ def plot_curves(by: dict[str, dict[str, list[dict[str, Any]]]], path: pathlib.Pa
             ax.plot(steps, mean, label=f"{variant} (n={len(same)})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
         ref = behaviour_reference() if experiment == "sac" else None
-        keep: list[int] = []
-        if ref is not None:
-            last = max(_values(r["curve"])[0][-1] for rs in by[experiment].values() for r in rs)
-            keep = [i for i, s in enumerate(ref["steps"]) if s <= last]
-        if ref is not None and keep:
+        keep = [] if ref is None else _reference_upto(
+            ref, max(_values(r["curve"])[0][-1] for rs in by[experiment].values() for r in rs))
+        if keep:
             ax.plot([ref["steps"][i] for i in keep], [ref["score_mean"][i] for i in keep], "k--", linewidth=1,
                     label="SAC behaviour run (seed 0)")
         ax.set_title({"sac": "SAC on Hopper-v5", "offline_to_online": "offline to online (TD3) on Hopper-v5"}[experiment])

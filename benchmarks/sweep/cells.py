@@ -160,6 +160,22 @@ def claim_path(cell: Cell) -> pathlib.Path:
     return cell.path.with_suffix(".claim")
 
 
+def read_claim(cell: Cell) -> dict[str, Any] | None:
+    """The holder of the cell's claim (``{}`` for an unreadable claim file), or None when there is no claim."""
+    try:
+        holder = json.loads(claim_path(cell).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        return {}
+    return holder if isinstance(holder, dict) else {}
+
+
+def is_stale(holder: dict[str, Any]) -> bool:
+    """Whether a claim's holder is a process of this host that has died (a claim of another host is never stale)."""
+    return holder.get("host") == platform.node() and isinstance(holder.get("pid"), int) and not pid_alive(holder["pid"])
+
+
 def try_claim(cell: Cell) -> str | None:
     """Claim a cell for this process (a file made with ``O_EXCL``); None when claimed, else who holds it.
 
@@ -174,11 +190,8 @@ def try_claim(cell: Cell) -> str | None:
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            try:
-                holder = json.loads(path.read_text())
-            except (OSError, ValueError):
-                holder = {}
-            if holder.get("host") == me["host"] and isinstance(holder.get("pid"), int) and not pid_alive(holder["pid"]):
+            holder = read_claim(cell) or {}
+            if is_stale(holder):
                 path.unlink(missing_ok=True)  # stale: that process died
                 continue
             return f"{holder.get('host', '?')} pid {holder.get('pid', '?')} since {holder.get('started', '?')}"

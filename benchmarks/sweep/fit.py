@@ -26,22 +26,23 @@ import argparse
 import dataclasses
 import json
 import pathlib
+import statistics
 import sys
 from collections.abc import Sequence
 
 from benchmarks.paths import SWEEP_RESULTS
 from benchmarks.sweep.backends import shared_pretraining_folder, train_config
-from benchmarks.sweep.cells import Cell, claim_path, is_finished
+from benchmarks.sweep.cells import Cell, is_finished, is_stale, read_claim
 from benchmarks.sweep.cost import estimate_cost
 from benchmarks.sweep.plan import plan
 from benchmarks.sweep.protocols import PROTOCOLS, Protocol
 from sb3_bisim.data.generate import default_output
 from sb3_bisim.experiment.pretrain_run import finished_pretrain
-from sb3_bisim.files import pid_alive
 
 #: the default factor on a cell's estimate
 MARGIN = 1.15
-#: minutes to allow for making a dataset of 1M transitions that is not on this disk yet (about 3-4 here)
+#: minutes to allow for making a dataset of 1M transitions that is not on this disk yet (hopper-medium-v5 took about
+#: 3.5 here, by its progress bar)
 GENERATE_MINUTES = 6.0
 
 
@@ -60,13 +61,9 @@ class Candidate:
 
 
 def _running(cell: Cell) -> bool:
-    """Whether a live process on this host holds the cell's claim (a claim of another host counts as live)."""
-    try:
-        holder = json.loads(claim_path(cell).read_text())
-    except (OSError, ValueError):
-        return False
-    pid = holder.get("pid") if isinstance(holder, dict) else None
-    return not isinstance(pid, int) or pid_alive(pid)
+    """Whether the cell's claim is held (by a live process of this host, or by another host: the sweep's rule)."""
+    holder = read_claim(cell)
+    return holder is not None and not is_stale(holder)
 
 
 def _encoder_ready(cell: Cell) -> bool:
@@ -75,14 +72,6 @@ def _encoder_ready(cell: Cell) -> bool:
     if not cell.protocol.share_pretraining or pretrain is None:
         return False
     return finished_pretrain(shared_pretraining_folder(cell, pretrain)) is not None
-
-
-def _median(values: list[float]) -> float | None:
-    values = sorted(values)
-    if not values:
-        return None
-    mid = len(values) // 2
-    return values[mid] if len(values) % 2 else (values[mid - 1] + values[mid]) / 2
 
 
 def measured_minutes(protocol: Protocol, out_root: str | pathlib.Path) -> tuple[dict[str, float], float | None]:
@@ -101,7 +90,7 @@ def measured_minutes(protocol: Protocol, out_root: str | pathlib.Path) -> tuple[
             train.setdefault(str(record.get("variant")), []).append(record["td3bc_wall_time_s"] / 60.0)
         if isinstance(record.get("pretrain_wall_time_s"), (int, float)) and not record.get("pretrain_resumed_at"):
             pretrain.append(record["pretrain_wall_time_s"] / 60.0)
-    return {v: _median(m) for v, m in train.items()}, _median(pretrain)
+    return {v: statistics.median(m) for v, m in train.items()}, statistics.median(pretrain) if pretrain else None
 
 
 def _dataset_missing(cell: Cell) -> bool:
