@@ -29,8 +29,10 @@
 # A session's processes end with it and a new session starts on a bare machine, so a cell still running at the end
 # is lost whole, checkpoint and all. With a deadline (start --for MINUTES writes it to $LOGS/deadline; a worker started
 # later reads the same file), a worker runs one cell at a time and only cells whose estimate fits in the minutes left
-# (python -m benchmarks.sweep.fit; the drop-in example's cells by its --dry-run estimates), and stops when none fits.
-# Without one it runs each queue line whole, as before.
+# (python -m benchmarks.sweep.fit; the drop-in example's cells by its --dry-run estimates). When no sweep cell fits,
+# it runs one anyway while 15 minutes or more are left (fit --fill: checkpointed cells first), since its core would
+# idle otherwise: a session that finds this disk kept (it happens) resumes it from its checkpoints, and fit then
+# counts only its steps left. It stops when nothing is left to run. Without a deadline it runs each queue line whole.
 # Datasets are generated on first use into $SB3_BISIM_DATA (default ~/.sb3_bisim/datasets) with mujoco 4.0.1, the
 # version the committed cells record; a file made on another CPU still has other bytes (rounding), which the
 # dataset cards keep apart (benchmarks.sweep.datasets.record_dataset).
@@ -123,20 +125,24 @@ minutes_left() {  # whole minutes until the deadline in $LOGS/deadline (epoch se
 }
 
 run_fitted() {  # K PROTOCOL SEEDS: one cell at a time, each one whose estimate fits before the deadline
-  local k="$1" protocol="$2" seeds="$3" left pick d v s m tried=()
+  local k="$1" protocol="$2" seeds="$3" left pick d v s m fill tried=()
   while true; do
     left="$(minutes_left)"
     pick="$(cd "$MAIN" && PYTHONPATH="$MAIN" OMP_NUM_THREADS=1 nice -n 19 "$PY" -m benchmarks.sweep.fit \
-      --protocol "$protocol" ${seeds:+--seeds "$seeds"} --out "$OUT" --minutes "$left" --exclude "${tried[@]}")" || {
+      --protocol "$protocol" ${seeds:+--seeds "$seeds"} --out "$OUT" --minutes "$left" --fill \
+      --exclude "${tried[@]}")" || {
       echo "=== $(date -u +%FT%TZ) worker $k: benchmarks.sweep.fit failed"; return 0; }
     if [ -z "$pick" ]; then
-      echo "=== $(date -u +%FT%TZ) worker $k: no $protocol cell${seeds:+ of seeds $seeds} fits in the $left min left"
+      echo "=== $(date -u +%FT%TZ) worker $k: no $protocol cell${seeds:+ of seeds $seeds} to run in the $left min left"
       return 0
     fi
     read -r d v s m <<<"$pick"
     tried+=("$d/$v/seed$s")  # once each: a cell that fails or is taken by the other worker is not picked again
+    fill=""
+    awk -v m="$m" -v left="$left" 'BEGIN { exit !(m > left) }' &&
+      fill="; a fill: it will not finish by the deadline, its checkpoints keep its progress if this disk is kept"
     echo "=== $(date -u +%FT%TZ) worker $k at $(git -C "$WORK/sweep-wt$k" rev-parse --short HEAD): $protocol $d $v" \
-      "seed $s (~$m min, $left left)"
+      "seed $s (~$m min, $left left$fill)"
     run_sweep "$k" "$protocol" "$v" "$d" "$s"
   done
 }

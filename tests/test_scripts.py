@@ -223,7 +223,30 @@ def test_background_worker_with_a_deadline_runs_only_the_cells_that_fit_one_at_a
     assert fits[2].endswith("--exclude hopper-medium-sampled-v5/td3bc/seed0")
     minutes = [float(f.split(" --minutes ")[1].split()[0]) for f in fits]
     assert all(58 <= m <= 60 for m in minutes)
-    assert "fits in the" in result.stdout and "(~50.0 min," in result.stdout
+    assert "to run in the" in result.stdout and "(~50.0 min," in result.stdout and "a fill" not in result.stdout
+    assert all(" --fill " in f for f in fits[1:])  # the sweep's cells, not the drop-in's (no checkpoints)
+
+
+def test_background_worker_logs_a_cell_that_does_not_fit_as_a_fill(tmp_path: Path) -> None:
+    # as above, but the one cell fit gives is estimated beyond the hour left (fit --fill's pick when none fits)
+    calls = tmp_path / "calls.txt"
+    fake = tmp_path / "sweepvenv" / "bin" / "python"
+    fake.parent.mkdir(parents=True)
+    fake.write_text(f"#!/bin/sh\necho \"$*\" >> {calls}\n"
+                    'case "$*" in *benchmarks.sweep.fit*"--protocol authors --seeds 0 "*)\n'
+                    f'  if [ ! -e {tmp_path}/picked ]; then touch {tmp_path}/picked; '
+                    'echo "hopper-medium-sampled-v5 td3bc 0 130.0"; fi ;;\nesac\n')
+    fake.chmod(0o755)
+    (tmp_path / "sweep-logs").mkdir()
+    (tmp_path / "sweep-logs" / "deadline").write_text(f"{int(time.time()) + 3600}\n")
+    subprocess.run(["git", "clone", "--quiet", "--shared", "--no-checkout", str(ROOT), str(tmp_path / "sweep-wt1")],
+                   check=True)
+    result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "worker", "1"], capture_output=True,
+                            text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
+    assert result.returncode == 0, result.stderr
+    assert "(~130.0 min, 59 left; a fill:" in result.stdout or "(~130.0 min, 60 left; a fill:" in result.stdout
+    assert [line.split(" --out ")[0] for line in calls.read_text().splitlines() if "benchmarks/sweep.py" in line] == [
+        "benchmarks/sweep.py --protocol authors --variants td3bc --datasets hopper-medium-sampled-v5 --seeds 0"]
 
 
 def test_background_start_refuses_a_deadline_that_is_not_whole_minutes() -> None:

@@ -10,7 +10,7 @@ import pytest
 
 from benchmarks.sweep import fit
 from benchmarks.sweep.backends import shared_pretraining_folder, train_config
-from benchmarks.sweep.cells import claim_path, result_path
+from benchmarks.sweep.cells import claim_path, result_path, run_folder
 from benchmarks.sweep.cost import estimate_cost
 from benchmarks.sweep.plan import plan
 from benchmarks.sweep.protocols import PROTOCOLS
@@ -66,9 +66,10 @@ def test_finished_running_and_excluded_cells_are_skipped(tmp_path):
     dead.wait()
     claim.write_text(json.dumps({"host": os.uname().nodename, "pid": dead.pid, "started": "then"}))
     assert fit.next_cell(AUTHORS, [0], tmp_path, 10_000).cell == cells[1]
-    # the same pid on another host is that host's process: its claim holds, as the sweep's own claims do
+    # the same pid on another host is that host's process: its claim holds, as the sweep's own claims do (and
+    # cells[2], which shares the encoder that cells[1] pretrains, would wait for it: it comes last)
     claim.write_text(json.dumps({"host": "elsewhere", "pid": dead.pid, "started": "then"}))
-    assert fit.next_cell(AUTHORS, [0], tmp_path, 10_000).cell == cells[2]
+    assert fit.next_cell(AUTHORS, [0], tmp_path, 10_000).cell == cells[3]
     names = [c.name for c in fit.candidates(AUTHORS, [0], tmp_path)]
     assert f"{cells[0].dataset}/{cells[0].variant}/seed0" not in names and len(names) == len(cells) - 1
 
@@ -143,3 +144,85 @@ def test_a_dataset_counts_as_missing_until_its_file_is_where_the_sweep_makes_it(
     path.parent.mkdir(parents=True)
     path.write_bytes(b"")
     assert not fit._dataset_missing(cell)
+
+
+def _checkpoint(cell, steps):
+    """A TD3+BC checkpoint of ``cell`` at ``steps`` in its run folder (the resume state only: what fit reads)."""
+    import zipfile
+
+    from sb3_bisim.experiment.checkpoints import RESUME_MEMBER
+
+    folder = run_folder(cell)
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {"format": "sb3_bisim.resume", "num_timesteps": steps, "rng": {}, "callbacks": {},
+             "logger": {"values": {}, "counts": {}}}
+    with zipfile.ZipFile(folder / "checkpoint.zip", "w") as archive:
+        archive.writestr(RESUME_MEMBER, json.dumps(state))
+
+
+def test_a_checkpointed_cell_goes_first_and_counts_only_the_steps_it_has_left(tmp_path):
+    cells = _cells(tmp_path)
+    td3bc = [c for c in cells if c.variant == "td3bc"]
+    paper = [c for c in cells if c.variant == "simsr_rs_ebs_paper"]
+    _finish(tmp_path, td3bc[0].dataset, "td3bc", 0, td3bc_wall_time_s=100 * 60.0)
+    _finish(tmp_path, paper[0].dataset, "simsr_rs_ebs_paper", 0, td3bc_wall_time_s=100 * 60.0,
+            pretrain_wall_time_s=20 * 60.0)
+    last = td3bc[-1]  # the plan's last td3bc cell, a quarter of it done
+    _checkpoint(last, AUTHORS.td3bc_steps // 4)
+    # an encoder cell whose shared pretraining is half done (its checkpoint and the steps of its sidecar)
+    folder = shared_pretraining_folder(paper[-1], train_config(paper[-1]).pretrain)
+    folder.mkdir(parents=True)
+    (folder / "checkpoint.pt").write_bytes(b"x")
+    (folder / "diagnostics.json").write_text(json.dumps({"steps": AUTHORS.pretrain_steps // 2, "curves": {}}))
+    left = {c.name: c for c in fit.candidates(AUTHORS, [0], tmp_path, margin=1.0)}
+    name = f"{last.dataset}/td3bc/seed0"
+    assert left[name].saved == (0, AUTHORS.td3bc_steps // 4) and left[name].minutes == pytest.approx(75.0)
+    pretraining = f"{paper[-1].dataset}/simsr_rs_ebs_paper/seed0"
+    assert left[pretraining].saved == (AUTHORS.pretrain_steps // 2, 0)
+    assert left[pretraining].minutes == pytest.approx(100.0 + 10.0)
+    assert left[f"{paper[1].dataset}/simsr_rs_ebs_paper/seed0"].minutes == pytest.approx(120.0)  # none saved
+    # the checkpointed cells first, in the plan's order
+    assert fit.next_cell(AUTHORS, [0], tmp_path, 10_000).cell in (last, paper[-1])
+    first = min(cells.index(last), cells.index(paper[-1]))
+    assert fit.next_cell(AUTHORS, [0], tmp_path, 10_000).cell == cells[first]
+    # a checkpoint that cannot be read counts as none (the sweep would start over)
+    (run_folder(last) / "checkpoint.zip").write_bytes(b"not a zip")
+    left = {c.name: c for c in fit.candidates(AUTHORS, [0], tmp_path, margin=1.0)}
+    assert left[name].saved == (0, 0) and left[name].minutes == pytest.approx(100.0)
+
+
+def test_a_cell_whose_encoder_a_running_sibling_pretrains_comes_last(tmp_path):
+    cells = _cells(tmp_path)
+    paper = next(c for c in cells if c.variant == "simsr_rs_ebs_paper")
+    norm = next(c for c in cells if c.variant == "simsr_rs_ebs_norm" and c.dataset == paper.dataset)
+    claim = claim_path(paper)
+    claim.parent.mkdir(parents=True, exist_ok=True)
+    claim.write_text(json.dumps({"host": os.uname().nodename, "pid": os.getpid(), "started": "now"}))
+    left = {c.name: c for c in fit.candidates(AUTHORS, [0], tmp_path)}
+    assert left[f"{norm.dataset}/simsr_rs_ebs_norm/seed0"].waits
+    assert sum(c.waits for c in left.values()) == 1  # the td3bc cell beside it needs no encoder
+    order = [c.cell for c in sorted((c for c in left.values() if not c.running), key=fit._order)]
+    assert order[-1] == norm
+    # once the encoder is on disk, nothing waits
+    _pretrained(paper)
+    assert not any(c.waits for c in fit.candidates(AUTHORS, [0], tmp_path))
+
+
+def test_fill_picks_a_cell_that_does_not_fit_only_with_time_for_checkpoints(tmp_path, capsys):
+    import dataclasses
+
+    cells = _cells(tmp_path)
+    _checkpoint(cells[4], 10_000)
+    assert fit.next_cell(AUTHORS, [0], tmp_path, 40) is None
+    chosen = fit.next_cell(AUTHORS, [0], tmp_path, 40, fill=True)
+    assert chosen is not None and chosen.cell == cells[4] and chosen.minutes > 40  # the checkpointed one
+    assert fit.next_cell(AUTHORS, [0], tmp_path, fit.FILL_MINUTES - 1, fill=True) is None
+    assert fit.next_cell(AUTHORS, [0], tmp_path, 40, exclude=[chosen.name], fill=True).cell == cells[0]
+    # a protocol without checkpoints would lose it all: no fill
+    assert fit.next_cell(dataclasses.replace(AUTHORS, checkpoint_every=None), [0], tmp_path, 40, fill=True) is None
+    assert fit.main(["--protocol", "authors", "--seeds", "0", "--out", str(tmp_path), "--minutes", "40",
+                     "--fill"]) == 0
+    dataset, variant, seed, minutes = capsys.readouterr().out.split()
+    assert (dataset, variant, int(seed)) == (cells[4].dataset, cells[4].variant, 0) and float(minutes) > 40
+    assert fit.main(["--protocol", "authors", "--seeds", "0", "--out", str(tmp_path), "--list"]) == 0
+    assert "TD3+BC step 10000" in capsys.readouterr().out
