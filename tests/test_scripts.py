@@ -194,16 +194,15 @@ def test_background_worker_runs_its_queue_lines_with_their_variants_datasets_and
                           text=True, check=True).stdout.strip() == ref
 
 
-def test_background_worker_with_a_deadline_runs_only_the_cells_that_fit_one_at_a_time(tmp_path: Path) -> None:
-    # a deadline an hour away; the stand-in python answers benchmarks.sweep.fit with one authors cell of seed 0, once
-    # (later asks get nothing), and records every call
+def _worker_with_a_deadline(tmp_path: Path, answer: str) -> tuple[subprocess.CompletedProcess, list[str]]:
+    """Worker 1 with a deadline an hour away, beside a stand-in python that answers benchmarks.sweep.fit for authors
+    seed 0 with ``answer`` once (later asks get nothing) and records every call: its result and the calls."""
     calls = tmp_path / "calls.txt"
     fake = tmp_path / "sweepvenv" / "bin" / "python"
     fake.parent.mkdir(parents=True)
     fake.write_text(f"#!/bin/sh\necho \"$*\" >> {calls}\n"
                     'case "$*" in *benchmarks.sweep.fit*"--protocol authors --seeds 0 "*)\n'
-                    f'  if [ ! -e {tmp_path}/picked ]; then touch {tmp_path}/picked; '
-                    'echo "hopper-medium-sampled-v5 td3bc 0 50.0"; fi ;;\nesac\n')
+                    f'  if [ ! -e {tmp_path}/picked ]; then touch {tmp_path}/picked; echo "{answer}"; fi ;;\nesac\n')
     fake.chmod(0o755)
     (tmp_path / "sweep-logs").mkdir()
     (tmp_path / "sweep-logs" / "deadline").write_text(f"{int(time.time()) + 3600}\n")
@@ -212,7 +211,11 @@ def test_background_worker_with_a_deadline_runs_only_the_cells_that_fit_one_at_a
     result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "worker", "1"], capture_output=True,
                             text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
     assert result.returncode == 0, result.stderr
-    lines = calls.read_text().splitlines()
+    return result, calls.read_text().splitlines()
+
+
+def test_background_worker_with_a_deadline_runs_only_the_cells_that_fit_one_at_a_time(tmp_path: Path) -> None:
+    result, lines = _worker_with_a_deadline(tmp_path, "hopper-medium-sampled-v5 td3bc 0 50.0")
     sweeps = [line.split(" --out ")[0] for line in lines if "benchmarks/sweep.py" in line]
     assert sweeps == ["benchmarks/sweep.py --protocol authors --variants td3bc --datasets hopper-medium-sampled-v5 "
                       "--seeds 0"]
@@ -228,24 +231,10 @@ def test_background_worker_with_a_deadline_runs_only_the_cells_that_fit_one_at_a
 
 
 def test_background_worker_logs_a_cell_that_does_not_fit_as_a_fill(tmp_path: Path) -> None:
-    # as above, but the one cell fit gives is estimated beyond the hour left (fit --fill's pick when none fits)
-    calls = tmp_path / "calls.txt"
-    fake = tmp_path / "sweepvenv" / "bin" / "python"
-    fake.parent.mkdir(parents=True)
-    fake.write_text(f"#!/bin/sh\necho \"$*\" >> {calls}\n"
-                    'case "$*" in *benchmarks.sweep.fit*"--protocol authors --seeds 0 "*)\n'
-                    f'  if [ ! -e {tmp_path}/picked ]; then touch {tmp_path}/picked; '
-                    'echo "hopper-medium-sampled-v5 td3bc 0 130.0"; fi ;;\nesac\n')
-    fake.chmod(0o755)
-    (tmp_path / "sweep-logs").mkdir()
-    (tmp_path / "sweep-logs" / "deadline").write_text(f"{int(time.time()) + 3600}\n")
-    subprocess.run(["git", "clone", "--quiet", "--shared", "--no-checkout", str(ROOT), str(tmp_path / "sweep-wt1")],
-                   check=True)
-    result = subprocess.run(["bash", str(ROOT / "benchmarks" / "background.sh"), "worker", "1"], capture_output=True,
-                            text=True, env={**os.environ, "SWEEP_WORK": str(tmp_path)})
-    assert result.returncode == 0, result.stderr
+    # the one cell fit gives is estimated beyond the hour left (fit --fill's pick when none fits)
+    result, lines = _worker_with_a_deadline(tmp_path, "hopper-medium-sampled-v5 td3bc 0 130.0")
     assert "(~130.0 min, 59 left; a fill:" in result.stdout or "(~130.0 min, 60 left; a fill:" in result.stdout
-    assert [line.split(" --out ")[0] for line in calls.read_text().splitlines() if "benchmarks/sweep.py" in line] == [
+    assert [line.split(" --out ")[0] for line in lines if "benchmarks/sweep.py" in line] == [
         "benchmarks/sweep.py --protocol authors --variants td3bc --datasets hopper-medium-sampled-v5 --seeds 0"]
 
 
