@@ -147,7 +147,7 @@ def test_an_interrupted_offline_to_online_cell_restarts_from_the_cached_offline_
 def test_the_report_has_one_row_per_variant_and_the_curves(run):
     _, cfg, _, _ = run
     md = dropin.report(cfg.out, cfg.out.parent / "report")
-    text = md.read_text()
+    text, per_seed = md.read_text().split("## Per seed")
     rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| variant")]
     assert [r.split(" | ")[0].lstrip("| ") for r in rows] == [dropin.VARIANT_LABELS[v] for v in (
         "scratch", "frozen", "finetuned", "finetuned_untrained", "td3bc_online", "td3_scratch")]
@@ -157,6 +157,13 @@ def test_the_report_has_one_row_per_variant_and_the_curves(run):
     online = _record(cfg, "offline_to_online/td3bc_online/seed0")["curve"]["score_mean"]
     cells = rows[4].split(" | ")
     assert cells[2:4] == [f"{online[0]:.1f}", f"{min(online[1:]):.1f}"]  # at step 0, the lowest after it
+    # the per-seed tables: a column per seed, each cell's own figures in it
+    seed_rows = [line for line in per_seed.splitlines() if line.startswith("| ") and not line.startswith("| variant")]
+    assert [r.split(" | ")[0].lstrip("| ") for r in seed_rows] == [r.split(" | ")[0].lstrip("| ") for r in rows]
+    assert seed_rows[1] == (f"| {dropin.VARIANT_LABELS['frozen']} | {record['curve']['score_mean'][-1]:.1f} / "
+                            f"{dropin.area(record['curve']):.1f} |")
+    assert seed_rows[4].endswith(f"| {online[0]:.1f} / {min(online[1:]):.1f} / {online[-1]:.1f} |")
+    assert per_seed.count("| variant | seed 0 |") == 2
     assert (md.parent / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

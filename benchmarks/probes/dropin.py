@@ -113,6 +113,11 @@ EXPERIMENTS: dict[str, tuple[str, ...]] = {
     "sac": ("scratch", "frozen", "finetuned", "finetuned_untrained"),
     "offline_to_online": ("td3bc_online", "td3_scratch"),
 }
+#: the experiments' section titles in the report
+EXPERIMENT_TITLES = {
+    "sac": "SAC online: from scratch, frozen encoder, fine-tuned encoder (and its control)",
+    "offline_to_online": "Offline to online: TD3BC then TD3, against TD3 from scratch",
+}
 VARIANT_LABELS = {
     "scratch": "SAC from scratch (raw states)",
     "frozen": "SAC on a frozen SimSR+RS+EBS encoder",
@@ -759,7 +764,7 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
           for e, variants in EXPERIMENTS.items()}
     if any(by["sac"].values()):
         group = [r for rs in by["sac"].values() for r in rs]
-        lines += ["## SAC online: from scratch, frozen encoder, fine-tuned encoder", "", _settings_line(group) + ".", "",
+        lines += [f"## {EXPERIMENT_TITLES['sac']}", "", _settings_line(group) + ".", "",
                   "| variant | seeds | final score | final return | AUC | wall time per cell (min) |",
                   "|---|---|---|---|---|---|"]
         for v, rs in by["sac"].items():
@@ -775,7 +780,7 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
             lines += [*reference, ""]
     if any(by["offline_to_online"].values()):
         group = [r for rs in by["offline_to_online"].values() for r in rs]
-        lines += ["## Offline to online: TD3BC then TD3, against TD3 from scratch", "", _settings_line(group) + ".", "",
+        lines += [f"## {EXPERIMENT_TITLES['offline_to_online']}", "", _settings_line(group) + ".", "",
                   "Score at online step 0: the TD3BC model's final offline score for `td3bc_online`, the untrained "
                   "policy's for `td3_scratch`. Lowest after step 0: the lowest evaluation after the first online "
                   "steps (the dip where the policy unlearns what it had).", "",
@@ -790,6 +795,7 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
                              f"{_mean_std([area(r['curve']) for r in rs])} | "
                              f"{np.mean([r['wall_s'] for r in rs]) / 60:.1f} |")
         lines.append("")
+    lines += _per_seed_lines(by)
     found_versions = sorted({json.dumps(r.get("versions", {}), sort_keys=True) for r in records})
     cpus = sorted({r.get("cpu", "unknown") for r in records})
     lines += [f"{len(records)} cells; CPU: {'; '.join(cpus)}; versions: "
@@ -798,6 +804,36 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
     md.write_text("\n".join(lines))
     plot_curves(by, report_dir / "curves.png")
     return md
+
+
+#: what the per-seed tables show of a cell, per experiment: a label and the figures of its curve
+PER_SEED: dict[str, tuple[str, Any]] = {
+    "sac": ("final score / AUC", lambda c: (_values(c)[1][-1], area(c))),
+    "offline_to_online": ("score at online step 0 / lowest after step 0 / after the online steps",
+                          lambda c: (_values(c)[1][0], lowest_after_start(c), _values(c)[1][-1])),
+}
+
+
+def _per_seed_lines(by: dict[str, dict[str, list[dict[str, Any]]]]) -> list[str]:
+    """The report's per-seed tables: the variants of one seed share its encoder or offline model, its env seed and
+    its evaluation start states, so a column pairs them (the means above hide which seed is which)."""
+    lines = []
+    for experiment, variants in by.items():
+        seeds = sorted({r["seed"] for rs in variants.values() for r in rs})
+        if not seeds:
+            continue
+        what, figures = PER_SEED[experiment]
+        if not lines:
+            lines += ["## Per seed", "", "The variants of one seed share its encoder (SAC) or its TD3BC model, its env "
+                      "seed and its evaluation start states, so each column pairs them.", ""]
+        lines += [f"{EXPERIMENT_TITLES[experiment].split(':')[0]}: {what}.", "",
+                  "| variant | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|" + "---|" * len(seeds)]
+        for v, rs in variants.items():
+            if rs:
+                of = {r["seed"]: " / ".join(f"{x:.1f}" for x in figures(r["curve"])) for r in rs}
+                lines.append(f"| {VARIANT_LABELS[v]} | " + " | ".join(of.get(s, "") for s in seeds) + " |")
+        lines.append("")
+    return lines
 
 
 def behaviour_reference(path: pathlib.Path = BEHAVIOUR_RUN) -> dict[str, list[float]] | None:
