@@ -116,9 +116,11 @@ def test_finished_cells_of_the_protocol_give_their_variants_wall_minutes(tmp_pat
     _finish(tmp_path, td3bc[1].dataset, "td3bc", 0, td3bc_wall_time_s=70 * 60.0)
     _finish(tmp_path, paper[0].dataset, "simsr_rs_ebs_paper", 0, td3bc_wall_time_s=80 * 60.0,
             pretrain_wall_time_s=12 * 60.0)
-    # a resumed cell's stage times count one attempt only: not used
-    _finish(tmp_path, td3bc[2].dataset, "td3bc", 0, td3bc_wall_time_s=5 * 60.0, resumed_at=1000)
     assert fit.measured_minutes(AUTHORS, tmp_path) == ({"td3bc": 60.0, "simsr_rs_ebs_paper": 80.0}, 12.0)
+    # a resumed cell's stage times add up its attempts: it counts as any other (median of 50, 70 and 75: 70)
+    _finish(tmp_path, td3bc[2].dataset, "td3bc", 0, td3bc_wall_time_s=75 * 60.0, resumed_at=[100_000])
+    assert fit.measured_minutes(AUTHORS, tmp_path)[0]["td3bc"] == 70.0
+    (result_path(tmp_path, "authors", td3bc[2].dataset, "td3bc", 0)).unlink()
     left = {c.name: c.minutes for c in fit.candidates(AUTHORS, [0], tmp_path, margin=1.0)}
     assert left[f"{td3bc[3].dataset}/td3bc/seed0"] == pytest.approx(60.0)
     assert left[f"{paper[1].dataset}/simsr_rs_ebs_paper/seed0"] == pytest.approx(92.0)  # with its pretraining

@@ -119,7 +119,9 @@ def _saved_steps(cell: Cell) -> tuple[int, int]:
 
 def measured_minutes(protocol: Protocol, out_root: str | pathlib.Path) -> tuple[dict[str, float], float | None]:
     """``({variant: median TD3+BC wall minutes}, median pretraining wall minutes)`` of the protocol's finished
-    cells (those resumed mid-way, whose stage times count only an attempt, left out)."""
+    cells. A cell resumed mid-way counts too: its stage times add up its attempts (each checkpoint keeps the
+    stage's seconds so far), so they are whole stages, a little above an uninterrupted one's (the steps after the
+    last checkpoint are run twice, counted once)."""
     train: dict[str, list[float]] = {}
     pretrain: list[float] = []
     for path in (pathlib.Path(out_root) / protocol.name).glob("*/*/seed*.json"):
@@ -127,11 +129,11 @@ def measured_minutes(protocol: Protocol, out_root: str | pathlib.Path) -> tuple[
             record = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if not isinstance(record, dict) or "final_normalized_score" not in record or record.get("resumed_at"):
+        if not isinstance(record, dict) or "final_normalized_score" not in record:
             continue
         if isinstance(record.get("td3bc_wall_time_s"), (int, float)):
             train.setdefault(str(record.get("variant")), []).append(record["td3bc_wall_time_s"] / 60.0)
-        if isinstance(record.get("pretrain_wall_time_s"), (int, float)) and not record.get("pretrain_resumed_at"):
+        if isinstance(record.get("pretrain_wall_time_s"), (int, float)):
             pretrain.append(record["pretrain_wall_time_s"] / 60.0)
     return {v: statistics.median(m) for v, m in train.items()}, statistics.median(pretrain) if pretrain else None
 
