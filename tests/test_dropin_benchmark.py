@@ -160,8 +160,10 @@ def test_the_report_has_one_row_per_variant_and_the_curves(run):
     # the per-seed tables: a column per seed, each cell's own figures in it
     seed_rows = [line for line in per_seed.splitlines() if line.startswith("| ") and not line.startswith("| variant")]
     assert [r.split(" | ")[0].lstrip("| ") for r in seed_rows] == [r.split(" | ")[0].lstrip("| ") for r in rows]
-    assert seed_rows[1] == (f"| {dropin.VARIANT_LABELS['frozen']} | {record['curve']['score_mean'][-1]:.1f} / "
-                            f"{dropin.area(record['curve']):.1f} |")
+    scores = record["curve"]["score_mean"]
+    assert seed_rows[1] == (f"| {dropin.VARIANT_LABELS['frozen']} | {scores[-1]:.1f} / "
+                            f"{sum(scores[-3:]) / 3:.1f} / {dropin.area(record['curve']):.1f} |")
+    assert rows[1].split(" | ")[3] == f"{sum(scores[-3:]) / 3:.1f}"  # the last 3 evaluations' mean
     assert seed_rows[4].endswith(f"| {online[0]:.1f} / {min(online[1:]):.1f} / {online[-1]:.1f} |")
     assert per_seed.count("| variant | seed 0 |") == 2
     assert (md.parent / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -230,3 +232,9 @@ def test_the_estimate_takes_the_online_stage_from_the_finished_cells_of_the_same
     assert seconds == measured["sac", "scratch"]
     # cells finished with other settings do not count
     assert dropin.measured_online_seconds(dataclasses.replace(cfg, steps=cfg.steps * 2)) == {}
+
+
+def test_the_mean_of_the_last_evaluations_takes_the_last_three_or_all():
+    curve = {"steps": [0, 5, 10, 15], "score_mean": [1.0, 12.0, 59.0, 64.0], "return_mean": [0.0, 0.0, 0.0, 0.0]}
+    assert dropin.last_mean(curve) == pytest.approx(45.0)
+    assert dropin.last_mean({**curve, "steps": [0, 5], "score_mean": [1.0, 12.0]}) == pytest.approx(6.5)

@@ -716,6 +716,16 @@ def area(curve: dict[str, Any]) -> float:
     return float(np.sum((values[1:] + values[:-1]) / 2 * np.diff(steps)) / (steps[-1] - steps[0]))
 
 
+#: evaluations at the end of a curve whose mean the report gives beside the final one (the sweep's reports check their
+#: verdicts the same way: one evaluation of SAC on Hopper can jump from 12 to 59 between two points 5k steps apart)
+LAST_EVALUATIONS = 3
+
+
+def last_mean(curve: dict[str, Any], k: int = LAST_EVALUATIONS) -> float:
+    """The mean score of the curve's last ``k`` evaluations (all of them where it has fewer)."""
+    return float(_values(curve)[1][-k:].mean())
+
+
 def lowest_after_start(curve: dict[str, Any]) -> float:
     """The lowest score of the curve after its first point (its first point where it has one only)."""
     values = _values(curve)[1]
@@ -755,7 +765,9 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
              f"Written by `python -m benchmarks.probes.dropin --report` from the cells in `{_shown(out)}`; the protocol "
              "is the docstring of `benchmarks/probes/dropin.py`. Scores are D4RL-normalised (hopper's reference returns), "
              "deterministic evaluations; mean ± std over seeds (ddof 1; one seed: its value). AUC: the area under the "
-             "score-vs-steps curve divided by the steps, the mean score over learning.", ""]
+             "score-vs-steps curve divided by the steps, the mean score over learning. One evaluation is noisy here "
+             f"(a policy's score can move by 40 between two evaluations 5k steps apart), so the SAC table gives the "
+             f"mean of each cell's last {LAST_EVALUATIONS} evaluations beside its final one.", ""]
     if not records:
         lines += ["No cells yet: nothing has run (`python -m benchmarks.probes.dropin`, `--dry-run` for the cost).", ""]
         md.write_text("\n".join(lines))
@@ -765,12 +777,13 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
     if any(by["sac"].values()):
         group = [r for rs in by["sac"].values() for r in rs]
         lines += [f"## {EXPERIMENT_TITLES['sac']}", "", _settings_line(group) + ".", "",
-                  "| variant | seeds | final score | final return | AUC | wall time per cell (min) |",
-                  "|---|---|---|---|---|---|"]
+                  f"| variant | seeds | final score | last {LAST_EVALUATIONS} evaluations | final return | AUC | "
+                  "wall time per cell (min) |", "|---|---|---|---|---|---|---|"]
         for v, rs in by["sac"].items():
             if rs:
                 lines.append(f"| {VARIANT_LABELS[v]} | {len(rs)} ({', '.join(str(r['seed']) for r in rs)}) | "
                              f"{_mean_std([_values(r['curve'])[1][-1] for r in rs])} | "
+                             f"{_mean_std([last_mean(r['curve']) for r in rs])} | "
                              f"{_mean_std([r['curve']['return_mean'][-1] for r in rs])} | "
                              f"{_mean_std([area(r['curve']) for r in rs])} | "
                              f"{np.mean([r['wall_s'] for r in rs]) / 60:.1f} |")
@@ -808,7 +821,8 @@ def report(out: pathlib.Path, report_dir: pathlib.Path) -> pathlib.Path:
 
 #: what the per-seed tables show of a cell, per experiment: a label and the figures of its curve
 PER_SEED: dict[str, tuple[str, Any]] = {
-    "sac": ("final score / AUC", lambda c: (_values(c)[1][-1], area(c))),
+    "sac": (f"final score / mean of the last {LAST_EVALUATIONS} evaluations / AUC",
+            lambda c: (_values(c)[1][-1], last_mean(c), area(c))),
     "offline_to_online": ("score at online step 0 / lowest after step 0 / after the online steps",
                           lambda c: (_values(c)[1][0], lowest_after_start(c), _values(c)[1][-1])),
 }
